@@ -1,0 +1,31 @@
+# Lobovsky et al. (2014) dam break, H = 300 mm: the report's validation case (identical to `mpsjax run` defaults).
+case: dam_break_lobovsky       # case name (output folder default: out/dam_break_lobovsky)
+particle_spacing: 0.005        # l0, m
+precision: float64             # float64 | float32
+reference_height: 0.3          # H: initial column height, m (Cp = p/(rho g H), tau = t sqrt(g/H))
+fluid:
+  density: 997.0               # kg/m^3 (fresh water, as in the experiment)
+  viscosity: 0.89e-6           # kinematic viscosity, m^2/s
+  gravity: 9.81                # m/s^2, acting in -y
+  blocks:                      # fluid rectangles [x0, y0, x1, y1], m: the 0.6 x 0.3 m column at the left wall
+    - [0.0, 0.0, 0.6, 0.3]
+tank:
+  length: 1.61                 # inner length, m
+  height: 0.6                  # wall height, m (nothing spills over)
+  wall_layers: 1               # wall particles (pressure solved)
+  dummy_layers: 2              # dummy particles behind them (PND only)
+time:
+  dt: 2.5e-4                   # time step, s (PolyMPS uses the same)
+  end: 1.0                     # simulated time, s (tau = 5.7)
+  output_every: 0.01           # s between snapshots
+pressure:
+  source: P-PND-DF             # O-PND | P-PND | O-PND-DF | P-PND-DF (report Eqs. 1-4)
+  c_s: 2.0                     # propagation speed of P-PND / P-PND-DF, m/s
+  gamma: 0.01                  # relaxation coefficient of O-PND / O-PND-DF
+  tolerance: 1.0e-6            # PCG relative residual
+probes:
+  pressure:                    # Lobovsky's sensors on the far wall x = 1.61 m; P1 has experimental data
+    - {name: P1, position: [1.61, 0.003], reference: lobovsky2014_H300_sensor1.csv}
+    - {name: P2, position: [1.61, 0.015]}
+    - {name: P3, position: [1.61, 0.03]}
+    - {name: P4, position: [1.61, 0.08]}

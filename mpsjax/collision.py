@@ -1,0 +1,23 @@
+"""Collision model against particle clustering (Lee et al. 2011, as in PolyMPS)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from mpsjax.neighbors import Pairs, gather
+
+
+def collide(velocity: jnp.ndarray, pairs: Pairs, movable: jnp.ndarray, distance: float,
+            restitution: float) -> jnp.ndarray:
+    """Velocity after inelastic collisions of pairs closer than `distance` that approach each other.
+
+    du_i = -(1 + e) mu_ij v_n e_ij with v_n = (u_i - u_j).e_ij > 0, mu_ij = 1/2 for a fluid partner (equal mass,
+    momentum conserved pairwise) and 1 for a fixed wall/dummy partner. All pairs use pre-collision velocities.
+    """
+    e = pairs.xij / jnp.where(pairs.valid, pairs.r, 1.0)[..., None]
+    u_j = gather(velocity, pairs.idx)
+    vn = jnp.sum((velocity[:, None, :] - u_j) * e, axis=-1)
+    hit = pairs.valid & (pairs.r < distance) & (vn > 0)
+    mu = jnp.where(gather(movable, pairs.idx, fill=False), 0.5, 1.0)
+    du = -jnp.sum(jnp.where(hit, (1 + restitution) * mu * vn, 0.0)[..., None] * e, axis=1)
+    return jnp.where(movable[:, None], velocity + du, velocity)

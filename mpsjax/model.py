@@ -1,0 +1,118 @@
+"""Typed simulation state, differentiable parameters and the static model resolved from a configuration."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpsjax.config import Config
+from mpsjax.geometry import DUMMY, FLUID, build_tank
+from mpsjax.kernel import LatticeConstants, lattice_constants
+from mpsjax.neighbors import NeighborSearch
+from mpsjax.probes import Probes, build_probes
+from mpsjax.sources import SourceTerm, make_source
+from mpsjax.surface import pnd_count_criterion, pnd_criterion
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class ParticleState:
+    """Particle state at the start of a step; `pressure` is the last solved pressure (warm start of the PPE)."""
+
+    position: jnp.ndarray  # (N, d) m
+    velocity: jnp.ndarray  # (N, d) m/s
+    pressure: jnp.ndarray  # (N,) Pa
+    time: jnp.ndarray  # () s
+    step: jnp.ndarray  # () int
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Params:
+    """Physical and numerical parameters that may be differentiated or batched (vmap) over."""
+
+    dt: jnp.ndarray
+    density: jnp.ndarray
+    viscosity: jnp.ndarray
+    gravity: jnp.ndarray
+    c_s: jnp.ndarray
+    gamma: jnp.ndarray
+    compressibility: jnp.ndarray
+
+
+@dataclass(frozen=True)
+class Model:
+    """Everything static about a case: geometry, particle kinds, radii, lattice constants, resolved choices."""
+
+    cfg: Config
+    l0: float
+    dim: int
+    dtype: object
+    kind: np.ndarray  # (N,) int8: 0 fluid, 1 wall, 2 dummy
+    c_pnd: LatticeConstants
+    c_grad: LatticeConstants
+    c_lap: LatticeConstants
+    source: SourceTerm
+    is_surface: Callable  # (n*, neighbour count) -> bool
+    search: NeighborSearch
+    probes: Probes
+    lower: np.ndarray  # bounding box of the wall particles: a fluid particle outside has escaped
+    upper: np.ndarray
+
+    @property
+    def n_particles(self) -> int:
+        return len(self.kind)
+
+    @property
+    def n_fluid(self) -> int:
+        return int((self.kind == FLUID).sum())
+
+
+def make_params(cfg: Config, dtype=jnp.float64, **overrides) -> Params:
+    """Params from a config; keyword overrides (e.g. dt=...) replace single values."""
+    values = dict(dt=cfg.time.dt, density=cfg.fluid.density, viscosity=cfg.fluid.viscosity,
+                  gravity=cfg.fluid.gravity, c_s=cfg.pressure.c_s, gamma=cfg.pressure.gamma,
+                  compressibility=cfg.pressure.compressibility)
+    values.update(overrides)
+    return Params(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
+
+
+def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
+    """Resolve a validated config into the static model, the initial state and the parameters."""
+    dtype = jnp.float64 if cfg.precision == "float64" else jnp.float32
+    l0 = cfg.particle_spacing
+    position, kind = build_tank(cfg)
+    dim = position.shape[1]
+    k = cfg.kernel
+    c_pnd, c_grad, c_lap = (lattice_constants(re, l0, dim) for re in (k.re_pnd, k.re_grad, k.re_lap))
+    fs = cfg.free_surface
+    if fs.criterion == "pnd":
+        def is_surface(n, count):
+            return pnd_criterion(n, c_pnd.n0, fs.beta)
+    else:
+        is_surface = partial(_pnd_count, n0=c_pnd.n0, beta=fs.beta, count0=c_lap.count, beta_count=fs.beta_count)
+    lower, upper = position.min(axis=0) - 0.5 * l0, position.max(axis=0) + 0.5 * l0
+    upper[1] = max(upper[1], cfg.tank.height) + 0.5 * cfg.tank.height  # room above the walls for splashes
+    search = NeighborSearch.create(lower, upper, cutoff=c_lap.re, skin=cfg.neighbors.skin * l0,
+                                   capacity_multiplier=cfg.neighbors.capacity_multiplier)
+    model = Model(cfg=cfg, l0=l0, dim=dim, dtype=dtype, kind=kind, c_pnd=c_pnd, c_grad=c_grad, c_lap=c_lap,
+                  source=make_source(cfg.pressure.source, cfg.pressure.pnd), is_surface=is_surface, search=search,
+                  probes=build_probes(cfg, position, kind), lower=lower, upper=upper)
+    n = len(kind)
+    state = ParticleState(position=jnp.asarray(position, dtype), velocity=jnp.zeros((n, dim), dtype),
+                          pressure=jnp.zeros(n, dtype), time=jnp.asarray(0.0, dtype), step=jnp.asarray(0))
+    return model, state, make_params(cfg, dtype)
+
+
+def _pnd_count(n, count, *, n0, beta, count0, beta_count):
+    return pnd_count_criterion(n, n0, beta, count, count0, beta_count)
+
+
+def pressure_carrying(kind: np.ndarray) -> np.ndarray:
+    """Fluid and wall particles carry a PPE pressure; dummies do not."""
+    return kind != DUMMY

@@ -1,0 +1,102 @@
+"""Pressure Poisson equation: matrix-free MPS Laplacian, Dirichlet rows, Jacobi-preconditioned CG.
+
+The PPE  <lap P>_i - rho alpha/dt^2 P_i = S_i  is solved in its negated, symmetric positive definite form K P = f
+(K = -lap + rho alpha/dt^2, f = -S) over the unknowns (fluid and wall particles that are not on the free surface).
+Free-surface rows are Dirichlet (P = 0) and dummy rows are identity, so one fixed-size vector holds everything.
+The Krylov loop is our own (it reports iterations, which `jax.scipy.sparse.linalg.cg` does not) and is wrapped
+in `jax.lax.custom_linear_solve`, so derivatives through the solve are implicit (another solve), not unrolled.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from mpsjax.neighbors import gather
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class PoissonSystem:
+    """K = diag - offdiag over a neighbour table; rows that are not unknowns are the identity."""
+
+    idx: jnp.ndarray  # (N, K) neighbour table
+    offdiag: jnp.ndarray  # (N, K) a w_ij for unknown i and unknown j, else 0
+    diag: jnp.ndarray  # (N,) a sum_j w_ij + rho alpha/dt^2 for unknowns, 1 elsewhere
+    unknown: jnp.ndarray  # (N,) bool
+
+    def matvec(self, x: jnp.ndarray) -> jnp.ndarray:
+        return self.diag * x - jnp.sum(self.offdiag * gather(x, self.idx), axis=1)
+
+
+def assemble(idx: jnp.ndarray, w_lap: jnp.ndarray, coef: float, unknown: jnp.ndarray,
+             counts: jnp.ndarray, shift: jnp.ndarray) -> PoissonSystem:
+    """Build K from Laplacian weights `w_lap` (0 for dummy or absent neighbours), coef = 2d/(lambda0 n0).
+
+    `counts` marks the neighbours that enter the diagonal (every non-dummy one, Dirichlet included); `shift`
+    is the compressibility term rho alpha/dt^2 added to the unknowns' diagonal.
+    """
+    unk_j = gather(unknown, idx, fill=False)
+    a_w = coef * w_lap
+    offdiag = jnp.where(unknown[:, None] & unk_j, a_w, 0.0)
+    diag = jnp.where(unknown, jnp.sum(jnp.where(counts, a_w, 0.0), axis=1) + shift, 1.0)
+    return PoissonSystem(idx=idx, offdiag=offdiag, diag=diag, unknown=unknown)
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class SolveInfo:
+    iterations: jnp.ndarray  # int
+    residual: jnp.ndarray  # true relative residual ||f - K P|| / ||f||
+    converged: jnp.ndarray  # bool
+
+
+def _pcg(matvec, b, x0, inv_diag, tol, maxiter):
+    """Jacobi-preconditioned CG; stops on ||r|| <= tol ||b|| (recursive residual) or maxiter."""
+    bnorm2 = jnp.vdot(b, b)
+    thresh = tol**2 * bnorm2
+    r = b - matvec(x0)
+    z = inv_diag * r
+    rz = jnp.vdot(r, z)
+
+    def cond(c):
+        _, r, _, _, _, k = c
+        return (jnp.vdot(r, r) > thresh) & (k < maxiter)
+
+    def body(c):
+        x, r, z, p, rz, k = c
+        q = matvec(p)
+        alpha = rz / jnp.vdot(p, q)
+        x = x + alpha * p
+        r = r - alpha * q
+        z = inv_diag * r
+        rz_new = jnp.vdot(r, z)
+        p = z + (rz_new / rz) * p
+        return x, r, z, p, rz_new, k + 1
+
+    x, *_, k = jax.lax.while_loop(cond, body, (x0, r, z, z, rz, jnp.asarray(0)))
+    return x, k
+
+
+def solve(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: float, maxiter: int):
+    """Solve K P = f by PCG from the warm start x0; returns P and SolveInfo (iterations, true residual)."""
+    f = jnp.where(system.unknown, f, 0.0)
+    x0 = jax.lax.stop_gradient(jnp.where(system.unknown, x0, 0.0))
+    inv_diag = jax.lax.stop_gradient(1.0 / system.diag)
+
+    def _solve(mv, b):
+        return _pcg(mv, b, x0, inv_diag, tol, maxiter)
+
+    def _tsolve(mv, b):  # K is symmetric; a cold start keeps the transposed solve independent of x0
+        return _pcg(mv, b, jnp.zeros_like(b), inv_diag, tol, maxiter)
+
+    p, iters = jax.lax.custom_linear_solve(system.matvec, f, _solve, _tsolve, symmetric=True, has_aux=True)
+    fnorm = jnp.sqrt(jnp.vdot(f, f))
+    res = jnp.sqrt(jnp.sum((f - system.matvec(p)) ** 2))
+    rel = jnp.where(fnorm > 0, res / jnp.where(fnorm > 0, fnorm, 1.0), res)
+    # converged when the true residual meets the tolerance (allowing rounding of the recursive residual)
+    info = SolveInfo(iterations=iters, residual=jax.lax.stop_gradient(rel),
+                     converged=jax.lax.stop_gradient(rel <= 10 * tol))
+    return p, info

@@ -1,0 +1,165 @@
+"""Run a case: jitted scan chunks (one per output interval), overflow re-allocation, failure checks, HDF5 output."""
+
+from __future__ import annotations
+
+import math
+import time as _time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from mpsjax.config import Config, to_yaml
+from mpsjax.model import Model, Params, ParticleState, build_model
+from mpsjax.step import StepDiagnostics, make_chunk
+
+
+class SimulationError(RuntimeError):
+    """A run went wrong (NaN, escaped particles, PPE not converging); the message says what, where and when."""
+
+
+@dataclass
+class RunResult:
+    """What a finished run returns: final state, per-step diagnostics and probe series (numpy)."""
+
+    model: Model
+    state: ParticleState
+    diagnostics: dict[str, np.ndarray]
+    probes: dict[str, np.ndarray]
+    wall_time: float
+    reallocations: int
+    path: Path | None = None
+
+
+def _plan(cfg: Config) -> tuple[int, int]:
+    """Total steps and steps per chunk (one chunk per output interval)."""
+    n_total = int(math.ceil(cfg.time.end / cfg.time.dt - 1e-9))
+    per = max(1, int(round(cfg.time.output_every / cfg.time.dt)))
+    return n_total, min(per, n_total)
+
+
+def _first_failure(d: dict, model: Model, fail_run: int, max_failed: int) -> tuple[int | None, str, int]:
+    """Index of the first failed step in a chunk and its message; also the running count of unconverged solves."""
+    n = len(d["time"])
+    for k in range(n):
+        t, step = float(d["time"][k]), int(d["step"][k])
+        where = f"step {step} (t = {t:.5f} s)"
+        if not d["finite"][k]:
+            i, x = int(d["worst"][k]), d["worst_position"][k]
+            return k, f"{where}: non-finite position or pressure, first at particle {i} near {np.round(x, 4)}", fail_run
+        if d["escaped"][k] > 0:
+            i, x = int(d["worst"][k]), d["worst_position"][k]
+            return k, (f"{where}: {int(d['escaped'][k])} fluid particle(s) left the domain "
+                       f"{np.round(model.lower, 4)}..{np.round(model.upper, 4)}; first: particle {i} at "
+                       f"{np.round(x, 4)} m"), fail_run
+        fail_run = 0 if d["ppe_converged"][k] else fail_run + 1
+        if fail_run >= max_failed:
+            return k, (f"{where}: PPE did not converge for {fail_run} consecutive steps (last: "
+                       f"{int(d['ppe_iterations'][k])} iterations, relative residual "
+                       f"{float(d['ppe_residual'][k]):.2e}, "
+                       f"tolerance {model.cfg.pressure.tolerance:.1e}, max_iterations "
+                       f"{model.cfg.pressure.max_iterations})"), fail_run
+    return None, "", fail_run
+
+
+def _to_numpy(diags: StepDiagnostics, step0: int) -> dict[str, np.ndarray]:
+    out = {k: np.asarray(v) for k, v in vars(diags).items()}
+    out["step"] = step0 + 1 + np.arange(len(out["time"]))
+    return out
+
+
+def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | None = None,
+        params: Params | None = None) -> RunResult:
+    """Run a validated case to `time.end`; writes DIR/result.h5 (+ result.xmf) when `out_dir` is given.
+
+    `progress(step, n_total, time, ppe_iterations, particle_steps_per_s)` is called after every chunk.
+    On failure the HDF5 file keeps everything up to the failing step and SimulationError is raised.
+    """
+    model, state, default_params = build_model(cfg)
+    params = default_params if params is None else params
+    n_total, per_chunk = _plan(cfg)
+    nbrs = model.search.allocate(state.position)
+    chunks: dict[int, Callable] = {}
+    writer = None
+    path = None
+    if out_dir is not None:
+        from mpsjax.io import ResultWriter
+
+        path = Path(out_dir) / "result.h5"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        probes = {name: {"units": u, "kind": k, **a} for name, u, k, a in
+                  zip(model.probes.names, model.probes.units, model.probes.kinds, model.probes.attrs, strict=True)}
+        attrs = {"rho": cfg.fluid.density, "g": cfg.fluid.gravity, "particle_spacing": cfg.particle_spacing,
+                 "dt": cfg.time.dt, "reference_height": cfg.reference_height, "case": cfg.case,
+                 "n_particles": model.n_particles, "n_fluid": model.n_fluid, "source": cfg.pressure.source}
+        if cfg.column_width is not None:
+            attrs["column_width"] = cfg.column_width
+        writer = ResultWriter(path, attrs=attrs, config_yaml=to_yaml(cfg), probes=probes, dim=model.dim)
+        _snapshot(writer, model, state)
+    all_diags: list[dict] = []
+    realloc = 0
+    fail_run = 0
+    done = 0
+    t_start = _time.perf_counter()
+    try:
+        while done < n_total:
+            n = min(per_chunk, n_total - done)
+            if n not in chunks:
+                chunks[n] = jax.jit(make_chunk(model, n))
+            extra = 0
+            while True:
+                new_state, new_nbrs, diags = chunks[n](state, nbrs, params)
+                d = _to_numpy(diags, done)
+                if not d["overflow"].any():
+                    break
+                realloc += 1  # re-run the chunk from its start with a larger table (never silently wrong)
+                extra += max(4, nbrs.idx.shape[1] // 4)
+                nbrs = model.search.allocate(state.position, extra_capacity=extra)
+                if realloc > 50:
+                    raise SimulationError(f"step {done}: neighbour list keeps overflowing after {realloc} "
+                                          "re-allocations")
+            k, msg, fail_run = _first_failure(d, model, fail_run, cfg.pressure.max_failed_steps)
+            if k is not None:
+                d = {key: v[: k + 1] for key, v in d.items()}
+            all_diags.append(d)
+            if writer is not None:
+                _append(writer, model, d)
+            if k is not None:
+                raise SimulationError(msg)
+            state, nbrs = new_state, new_nbrs
+            done += n
+            if writer is not None:
+                _snapshot(writer, model, state)
+            if progress is not None:
+                el = _time.perf_counter() - t_start
+                progress(done, n_total, float(state.time), float(np.mean(d["ppe_iterations"])),
+                         model.n_particles * done / max(el, 1e-9))
+        if writer is not None:
+            writer.set_status("completed")
+    except BaseException as exc:
+        if writer is not None:
+            writer.set_status("failed", str(exc))
+        raise
+    finally:
+        if writer is not None:
+            writer.close()
+    wall = _time.perf_counter() - t_start
+    diag = {k: np.concatenate([d[k] for d in all_diags]) for k in all_diags[0]} if all_diags else {}
+    probes_out = {name: diag["probes"][:, i] for i, name in enumerate(model.probes.names)} if diag else {}
+    return RunResult(model=model, state=state, diagnostics=diag, probes=probes_out, wall_time=wall,
+                     reallocations=realloc, path=path)
+
+
+def _append(writer, model: Model, d: dict) -> None:
+    writer.append_probes(d["time"], {name: d["probes"][:, i] for i, name in enumerate(model.probes.names)})
+    writer.append_diagnostics(d["time"], ppe_iterations=d["ppe_iterations"], ppe_residual=d["ppe_residual"],
+                              ppe_converged=d["ppe_converged"].astype(np.int8), n_surface=d["n_surface"],
+                              max_speed=d["max_speed"])
+    writer.flush()
+
+
+def _snapshot(writer, model: Model, state: ParticleState) -> None:
+    writer.write_snapshot(float(state.time), np.asarray(state.position), np.asarray(state.velocity),
+                          np.asarray(state.pressure), model.kind)

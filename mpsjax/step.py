@@ -1,0 +1,137 @@
+"""One semi-implicit MPS step as a pure function (state, neighbours, params) -> (state, neighbours, diagnostics).
+
+Order (Koshizuka & Oka 1996 with the report's source terms):
+ 1. at r^t: n^t, viscosity; predictor u* = u + dt (g + nu lap u), r* = r + dt u* (fluid only)
+ 2. neighbour update at r*; collision on u*; n*, free-surface flags, div u*
+ 3. PPE with the selected source term (Eqs. 1-4), PCG; negative pressure clamped to 0
+ 4. corrector with the minimum-pressure gradient: u' = -dt/rho grad P, u = u* + u', r = r* + dt u'
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from mpsjax import ppe
+from mpsjax.collision import collide
+from mpsjax.geometry import DUMMY, FLUID
+from mpsjax.kernel import weight
+from mpsjax.model import Model, Params, ParticleState
+from mpsjax.neighbors import gather, pair_geometry
+from mpsjax.operators import divergence, gradient, laplacian, neighbour_count, number_density
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class StepDiagnostics:
+    """Per-step record, stacked over a scan chunk."""
+
+    time: jnp.ndarray
+    ppe_iterations: jnp.ndarray
+    ppe_residual: jnp.ndarray
+    ppe_converged: jnp.ndarray
+    n_surface: jnp.ndarray
+    max_speed: jnp.ndarray
+    escaped: jnp.ndarray  # number of fluid particles outside the domain
+    finite: jnp.ndarray  # all positions and pressures finite
+    overflow: jnp.ndarray  # neighbour list overflowed at this step
+    worst: jnp.ndarray  # index of the first escaped or non-finite particle (0 if none)
+    worst_position: jnp.ndarray  # (d,) its position
+    probes: jnp.ndarray  # (n_probes,)
+
+
+def make_step(model: Model) -> Callable:
+    """Build the step function of a model; every choice is resolved here, outside jit."""
+    cfg = model.cfg
+    dtype = model.dtype
+    kind = jnp.asarray(model.kind)
+    fluid = kind == FLUID
+    carrier = kind != DUMMY
+    l0 = model.l0
+    re_n, re_g, re_l = model.c_pnd.re, model.c_grad.re, model.c_lap.re
+    n0_n, n0_g, n0_l, lam0 = model.c_pnd.n0, model.c_grad.n0, model.c_lap.n0, model.c_lap.lambda0
+    lap_coef = 2 * model.dim / (lam0 * n0_l)
+    source = model.source
+    pc = cfg.pressure
+    col = cfg.collision
+    hydrostatic_dummies = pc.dummy_term == "hydrostatic"
+    lower = jnp.asarray(model.lower, dtype)
+    upper = jnp.asarray(model.upper, dtype)
+    search = model.search
+    probes = model.probes
+
+    def step(state: ParticleState, nbrs, params: Params):
+        dt, rho = params.dt, params.density
+        gvec = jnp.zeros(model.dim, dtype).at[-1].set(-params.gravity)
+        # 1. explicit part at r^t
+        pt = pair_geometry(state.position, nbrs.idx)
+        n_t = number_density(weight(pt.r, re_n)) if source.pnd == "n^t" else None
+        visc = params.viscosity * laplacian(state.velocity, pt, weight(pt.r, re_l), n0_l, lam0)
+        u_star = jnp.where(fluid[:, None], state.velocity + dt * (visc + gvec), state.velocity)
+        r_star = jnp.where(fluid[:, None], state.position + dt * u_star, state.position)
+        # 2. geometry at r*
+        nbrs = search.update(r_star, nbrs)
+        ps = pair_geometry(r_star, nbrs.idx)
+        if col.enabled:
+            u_star = collide(u_star, ps, fluid, col.distance * l0, col.restitution)
+        n_star = number_density(weight(ps.r, re_n))
+        surface = model.is_surface(n_star, neighbour_count(ps, re_l)) & carrier
+        unknown = carrier & ~surface
+        # 3. PPE
+        n_src = n_star if source.pnd == "n*" else n_t
+        div = divergence(u_star, ps, weight(ps.r, re_g), n0_g) if source.uses_divergence else None
+        s = source(params, l0, n_src, n0_n, div)
+        carrier_j = gather(carrier, ps.idx, fill=False)
+        w_l = weight(ps.r, re_l)
+        f = -s
+        if hydrostatic_dummies:  # dummy neighbour pressure extrapolated hydrostatically: known term to the rhs
+            dummy_j = ps.valid & ~carrier_j
+            f = f + lap_coef * rho * jnp.sum(jnp.where(dummy_j, w_l * (ps.xij @ gvec), 0.0), axis=1)
+        shift = rho * params.compressibility / dt**2
+        system = ppe.assemble(ps.idx, jnp.where(carrier_j, w_l, 0.0), lap_coef, unknown, carrier_j, shift)
+        p, info = ppe.solve(system, f, state.pressure, pc.tolerance, pc.max_iterations)
+        p = jnp.where(unknown, p, 0.0)
+        if pc.clamp_negative:
+            p = jnp.maximum(p, 0.0)
+        # 4. corrector with the minimum-pressure gradient (dummies excluded)
+        w_g = jnp.where(carrier_j, weight(ps.r, re_g), 0.0)
+        p_min = jnp.minimum(p, jnp.min(jnp.where(w_g > 0, gather(p, ps.idx), jnp.inf), axis=1))
+        grad_p = gradient(p, ps, w_g, n0_g, phi_ref=p_min)
+        du = jnp.where(fluid[:, None], -(dt / rho) * grad_p, 0.0)
+        position = r_star + dt * du
+        velocity = u_star + du
+        new = ParticleState(position=position, velocity=velocity, pressure=p, time=state.time + dt,
+                            step=state.step + 1)
+        outside = jnp.any((position < lower) | (position > upper), axis=1) & fluid
+        bad = outside | ~jnp.all(jnp.isfinite(position), axis=1) | ~jnp.isfinite(p)
+        worst = jnp.argmax(bad)
+        diag = StepDiagnostics(
+            time=new.time, ppe_iterations=info.iterations, ppe_residual=info.residual,
+            ppe_converged=info.converged, n_surface=jnp.sum(surface & fluid),
+            max_speed=jnp.sqrt(jnp.max(jnp.sum(jnp.where(fluid[:, None], velocity**2, 0.0), axis=1))),
+            escaped=jnp.sum(outside), finite=jnp.all(jnp.isfinite(position)) & jnp.all(jnp.isfinite(p)),
+            overflow=nbrs.did_buffer_overflow != 0, worst=worst, worst_position=position[worst],
+            probes=probes.evaluate(position, p, kind, params.gravity, rho),
+        )
+        return new, nbrs, diag
+
+    return step
+
+
+def make_chunk(model: Model, n_steps: int) -> Callable:
+    """`lax.scan` of `n_steps` steps: (state, nbrs, params) -> (state, nbrs, stacked diagnostics)."""
+    step = make_step(model)
+
+    def chunk(state, nbrs, params):
+        def body(carry, _):
+            st, nb = carry
+            st, nb, d = step(st, nb, params)
+            return (st, nb), d
+
+        (state, nbrs), diags = jax.lax.scan(body, (state, nbrs), None, length=n_steps)
+        return state, nbrs, diags
+
+    return chunk

@@ -1,0 +1,83 @@
+"""PPE: the matrix-free K is symmetric positive definite, PCG solves a manufactured system, gradients are implicit."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mpsjax  # noqa: F401
+from mpsjax import ppe
+from mpsjax.config import load_config
+from mpsjax.geometry import DUMMY
+from mpsjax.kernel import weight
+from mpsjax.model import build_model
+from mpsjax.neighbors import gather, pair_geometry
+from mpsjax.operators import number_density
+
+TINY = {"case": "t", "particle_spacing": 0.02, "reference_height": 0.2, "tank": {"length": 0.3, "height": 0.3},
+        "fluid": {"blocks": [[0, 0, 0.3, 0.2]]}, "probes": {"pressure": []}}
+
+
+@pytest.fixture(scope="module")
+def system():
+    cfg = load_config(TINY)
+    model, state, params = build_model(cfg)
+    nbrs = model.search.allocate(state.position)
+    pairs = pair_geometry(state.position, nbrs.idx)
+    carrier = jnp.asarray(model.kind != DUMMY)
+    n = number_density(weight(pairs.r, model.c_pnd.re))
+    unknown = carrier & (n >= 0.97 * model.c_pnd.n0)
+    carrier_j = gather(carrier, pairs.idx, fill=False)
+    w = jnp.where(carrier_j, weight(pairs.r, model.c_lap.re), 0.0)
+    coef = 4 / (model.c_lap.lambda0 * model.c_lap.n0)
+    return ppe.assemble(pairs.idx, w, coef, unknown, carrier_j, 1e-3), unknown
+
+
+def _dense(sys_):
+    n = sys_.diag.shape[0]
+    return np.stack([np.asarray(sys_.matvec(jnp.eye(n)[i])) for i in range(n)], axis=1)
+
+
+def test_matrix_is_symmetric_positive_definite_with_identity_rows(system):
+    sys_, unknown = system
+    k = _dense(sys_)
+    assert np.allclose(k, k.T, atol=1e-9 * np.abs(k).max())
+    assert np.linalg.eigvalsh(k).min() > 0
+    off = ~np.asarray(unknown)
+    assert np.allclose(k[off][:, off], np.eye(off.sum()))
+    assert unknown.sum() > 50 and off.sum() > 50
+
+
+def test_pcg_solves_a_manufactured_system_and_reports_iterations(system):
+    sys_, unknown = system
+    rng = np.random.default_rng(0)
+    p_true = jnp.where(unknown, jnp.asarray(rng.uniform(0, 1000, unknown.shape[0])), 0.0)
+    f = sys_.matvec(p_true)
+    p, info = ppe.solve(sys_, f, jnp.zeros_like(f), 1e-10, 1000)
+    assert np.allclose(p, p_true, rtol=0, atol=1e-5)
+    assert bool(info.converged) and float(info.residual) < 1e-9
+    assert 5 < int(info.iterations) < 1000
+    # warm start from the solution converges immediately
+    _, info2 = ppe.solve(sys_, f, p_true, 1e-10, 1000)
+    assert int(info2.iterations) <= 1
+
+
+def test_iteration_cap_is_reported_as_not_converged(system):
+    sys_, unknown = system
+    f = jnp.where(unknown, 1.0, 0.0)
+    _, info = ppe.solve(sys_, f, jnp.zeros_like(f), 1e-12, 3)
+    assert int(info.iterations) == 3 and not bool(info.converged)
+
+
+def test_gradient_through_the_solve_matches_the_adjoint(system):
+    sys_, unknown = system
+    f0 = jnp.where(unknown, 1.0, 0.0)
+    c = jnp.where(unknown, jnp.linspace(0, 1, f0.shape[0]), 0.0)
+
+    def loss(scale):
+        p, _ = ppe.solve(sys_, scale * f0, jnp.zeros_like(f0), 1e-12, 2000)
+        return jnp.vdot(c, p)
+
+    g = jax.grad(loss)(2.0)
+    fd = (loss(2.0 + 1e-3) - loss(2.0 - 1e-3)) / 2e-3
+    assert float(g) == pytest.approx(float(fd), rel=1e-6)
