@@ -71,16 +71,18 @@ def _to_numpy(diags: StepDiagnostics, step0: int) -> dict[str, np.ndarray]:
 
 
 def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | None = None,
-        params: Params | None = None) -> RunResult:
+        params: Params | None = None, extra_capacity: int = 0) -> RunResult:
     """Run a validated case to `time.end`; writes DIR/result.h5 (+ result.xmf) when `out_dir` is given.
 
     `progress(step, n_total, time, ppe_iterations, particle_steps_per_s)` is called after every chunk.
+    `extra_capacity` adds slots to (negative: removes them from) the first neighbour table, e.g. to exercise
+    the overflow re-run.
     On failure the HDF5 file keeps everything up to the failing step and SimulationError is raised.
     """
     model, state, default_params = build_model(cfg)
     params = default_params if params is None else params
     n_total, per_chunk = _plan(cfg)
-    nbrs = model.search.allocate(state.position)
+    nbrs = model.search.allocate(state.position, extra_capacity=extra_capacity)
     chunks: dict[int, Callable] = {}
     writer = None
     path = None

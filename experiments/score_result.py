@@ -1,0 +1,45 @@
+"""Score a dam-break result.h5: P1 NRMSD over tau in [3, 5] against Lobovsky et al. (2014), impact time, cost.
+
+    python experiments/score_result.py out/dam_break_lobovsky/result.h5
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+from mpsjax.io import read_result
+from mpsjax.metrics import first_impact_time, load_lobovsky_sensor1, nrmsd, oscillation_measure
+
+
+def score(path: str, probe: str = "P1") -> dict:
+    res = read_result(path)
+    a = res.attrs
+    h, g, rho = a["reference_height"], a["g"], a["rho"]
+    t, p = res.probes[probe]
+    tau, cp = t * np.sqrt(g / h), p / (rho * g * h)
+    tau_e, cp_e = load_lobovsky_sensor1()
+    err = nrmsd(tau, cp, tau_e, cp_e, (3.0, 5.0))
+    d = res.diagnostics
+    return {"result": path, "status": res.status, "n_particles": int(a.get("n_particles", -1)),
+            "particle_spacing": a["particle_spacing"], "dt": a["dt"], "source": a.get("source"),
+            "nrmsd_range": err["range"], "nrmsd_max": err["max"],
+            "first_impact_tau": first_impact_time(tau, cp, 0.5),
+            "first_impact_tau_exp": first_impact_time(tau_e, cp_e, 0.5),
+            "oscillation": oscillation_measure(tau, cp, (3.0, 5.0), cutoff_period=0.1),
+            "ppe_iterations_mean": float(np.mean(d["ppe_iterations"])),
+            "ppe_residual_max": float(np.max(d["ppe_residual"]))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("result")
+    ap.add_argument("--probe", default="P1")
+    args = ap.parse_args()
+    print(json.dumps(score(args.result, args.probe), indent=2))
+
+
+if __name__ == "__main__":
+    main()
