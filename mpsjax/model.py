@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpsjax.config import Config
-from mpsjax.geometry import DUMMY, FLUID, build_tank
+from mpsjax.geometry import FLUID, build_tank
 from mpsjax.kernel import LatticeConstants, lattice_constants
 from mpsjax.neighbors import NeighborSearch
 from mpsjax.probes import Probes, build_probes
@@ -111,8 +111,3 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
 
 def _pnd_count(n, count, *, n0, beta, count0, beta_count):
     return pnd_count_criterion(n, n0, beta, count, count0, beta_count)
-
-
-def pressure_carrying(kind: np.ndarray) -> np.ndarray:
-    """Fluid and wall particles carry a PPE pressure; dummies do not."""
-    return kind != DUMMY

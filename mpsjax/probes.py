@@ -81,8 +81,9 @@ def build_probes(cfg: Config, position: np.ndarray, kind: np.ndarray) -> Probes:
         a = {"position": [float(x), float(y)], "method": p.method, "size": float(p.size)}
         if p.reference:
             a["reference"] = p.reference
+        side = abs(x - length) < 1e-9 or abs(x) < 1e-9  # side wall (tangential = y) or bottom (tangential = x)
         if p.method == "wall":
-            if abs(x - length) < 1e-9 or abs(x) < 1e-9:  # side wall: tangential = y
+            if side:
                 normal_d = np.abs(position[:, 0] - (x + (l0 / 2 if x > 0 else -l0 / 2)))
                 tang = np.abs(position[:, 1] - y)
             else:  # bottom
@@ -98,9 +99,9 @@ def build_probes(cfg: Config, position: np.ndarray, kind: np.ndarray) -> Probes:
             row = sel / sel.sum()
             wall_rows.append(row)
             wall_slots.append(slot)
-            a["particles"] = [int(i) for i in np.where(sel)[0]]
-            a["particle_y" if abs(x - length) < 1e-9 or abs(x) < 1e-9 else "particle_x"] = [
-                float(position[i, 1 if abs(x - length) < 1e-9 or abs(x) < 1e-9 else 0]) for i in np.where(sel)[0]]
+            chosen = np.where(sel)[0]
+            a["particles"] = [int(i) for i in chosen]
+            a["particle_y" if side else "particle_x"] = [float(position[i, 1 if side else 0]) for i in chosen]
         else:
             kpts.append([x, y])
             kslots.append(slot)
