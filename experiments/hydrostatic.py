@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from mpsjax.config import SOURCE_TERMS, load_config
+from mpsjax.metrics import hydrostatic_profile_error
 from mpsjax.simulate import run
 
 DEPTH = 0.3
@@ -44,9 +45,8 @@ def main() -> None:
         t = res.diagnostics["time"]
         late = t > t[-1] / 2
         b = res.probes["bottom"][late]
-        pos, p = np.asarray(res.state.position), np.asarray(res.state.pressure)
-        mid = (res.model.kind == 0) & (np.abs(pos[:, 0] - 0.2) < 0.1) & (pos[:, 1] < DEPTH - 2 * args.l0)
-        err = (p[mid] - rho_g * (DEPTH - args.l0 / 2 - pos[mid, 1])) / (rho_g * DEPTH)
+        err = hydrostatic_profile_error(res.state.position, res.state.pressure, res.model.kind, DEPTH, args.l0,
+                                        rho_g, (0.1, 0.3))
         rows.append({"source": source, "l0": args.l0, "bottom_over_rho_g_H": float(b.mean() / (rho_g * DEPTH)),
                      "bottom_std_over_mean": float(b.std() / b.mean()), "profile_mean_error": float(err.mean()),
                      "profile_max_error": float(np.abs(err).max()),

@@ -250,3 +250,15 @@ def surge_front_errors(
 def surge_front_error(T_num: np.ndarray, Z_num: np.ndarray, T_exp: np.ndarray, Z_exp: np.ndarray) -> float:
     """Maximum relative error of the surge front Z over the experimental points in the numerical T range."""
     return surge_front_errors(T_num, Z_num, T_exp, Z_exp)["max"]
+
+
+def hydrostatic_profile_error(position: np.ndarray, pressure: np.ndarray, kind: np.ndarray, depth: float,
+                              l0: float, rho_g: float, x_range: tuple[float, float]) -> np.ndarray:
+    """(p - rho g (H - l0/2 - y)) / (rho g H) of fluid particles with x in x_range and y < H - 2 l0.
+
+    The Dirichlet (p = 0) layer of a calm surface is the top particle row, l0/2 below H, hence H - l0/2.
+    """
+    pos, p = np.asarray(position), np.asarray(pressure)
+    sel = ((np.asarray(kind) == 0) & (pos[:, 0] >= x_range[0]) & (pos[:, 0] <= x_range[1])
+           & (pos[:, 1] < depth - 2 * l0))
+    return (p[sel] - rho_g * (depth - l0 / 2 - pos[sel, 1])) / (rho_g * depth)

@@ -5,6 +5,7 @@ import pytest
 
 import mpsjax  # noqa: F401
 from mpsjax.config import load_config
+from mpsjax.metrics import hydrostatic_profile_error
 from mpsjax.simulate import run
 
 L0 = 0.02
@@ -34,10 +35,8 @@ def _errors(res):
     t = res.diagnostics["time"]
     late = t > t[-1] / 2
     bottom = res.probes["bottom"][late].mean() / (rho_g * DEPTH)
-    pos, p = np.asarray(res.state.position), np.asarray(res.state.pressure)
-    mid = (res.model.kind == 0) & (np.abs(pos[:, 0] - 0.2) < 0.1) & (pos[:, 1] < DEPTH - 2 * L0)
-    # the Dirichlet layer sits l0/2 below the surface: expected rho g (H - l0/2 - y)
-    err = (p[mid] - rho_g * (DEPTH - L0 / 2 - pos[mid, 1])) / (rho_g * DEPTH)
+    err = hydrostatic_profile_error(res.state.position, res.state.pressure, res.model.kind, DEPTH, L0, rho_g,
+                                    (0.1, 0.3))
     return bottom, float(np.mean(err)), float(np.max(np.abs(err)))
 
 
