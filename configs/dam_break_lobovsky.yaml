@@ -22,6 +22,7 @@ pressure:
   source: P-PND-DF             # O-PND | P-PND | O-PND-DF | P-PND-DF (report Eqs. 1-4)
   c_s: 2.0                     # propagation speed of P-PND / P-PND-DF, m/s
   gamma: 0.01                  # relaxation coefficient of O-PND / O-PND-DF
+  gradient: corrected          # minimum-pressure gradient with a corrective matrix | minimum | plain
   tolerance: 1.0e-6            # PCG relative residual
 probes:
   pressure:                    # Lobovsky's sensors on the far wall x = 1.61 m; P1 has experimental data

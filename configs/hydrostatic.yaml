@@ -22,6 +22,7 @@ pressure:
   source: P-PND-DF             # O-PND | P-PND | O-PND-DF | P-PND-DF (report Eqs. 1-4)
   c_s: 2.0                     # propagation speed of P-PND / P-PND-DF, m/s
   gamma: 0.01                  # relaxation coefficient of O-PND / O-PND-DF
+  gradient: corrected          # minimum-pressure gradient with a corrective matrix | minimum | plain
 probes:
   pressure:                    # sensors: [x, y] on a wall surface
     - {name: bottom, position: [0.25, 0.0]}

@@ -11,7 +11,7 @@ fluid:
   blocks:                      # the column [x0, y0, x1, y1], m
     - [0.0, 0.0, 0.1, 0.2]
 tank:
-  length: 0.6                  # inner length, m (front reaches Z = 6 before the far wall)
+  length: 1.0                  # inner length, m (the front stays clear of the far wall, Z < 10)
   height: 0.3                  # wall height, m
   wall_layers: 1               # wall particles (pressure solved)
   dummy_layers: 2              # dummy particles behind them (PND only)
@@ -23,6 +23,7 @@ pressure:
   source: P-PND-DF             # O-PND | P-PND | O-PND-DF | P-PND-DF (report Eqs. 1-4)
   c_s: 2.0                     # propagation speed of P-PND / P-PND-DF, m/s
   gamma: 0.01                  # relaxation coefficient of O-PND / O-PND-DF
+  gradient: corrected          # minimum-pressure gradient with a corrective matrix | minimum | plain
 probes:
   pressure: []                 # no pressure sensors in this case
   surge_front: true            # record the leading-edge x of the fluid

@@ -4,7 +4,8 @@
 
 Tank 0.4 m long, water 0.3 m deep, dt = l0/20 s. Bottom pressure: the wall-particle probe at (0.2, 0) averaged
 over the second half of the run, relative to rho g H; oscillation = std/mean of it over the same half; profile:
-fluid particles in the middle 0.2 m at the last step against rho g (H - l0/2 - y) (Dirichlet layer l0/2 below H).
+fluid particles in the middle 0.2 m, every snapshot of the second half, against rho g (H - l0/2 - y)
+(the Dirichlet layer is l0/2 below H). See mpsjax.metrics.hydrostatic_errors.
 """
 
 from __future__ import annotations
@@ -13,10 +14,9 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
-from mpsjax.config import SOURCE_TERMS, load_config
-from mpsjax.metrics import hydrostatic_profile_error
+from mpsjax.config import SOURCE_TERMS as SOURCES
+from mpsjax.config import load_config
+from mpsjax.metrics import hydrostatic_errors
 from mpsjax.simulate import run
 
 DEPTH = 0.3
@@ -38,18 +38,15 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--out", default="experiments/results/hydrostatic")
     args = ap.parse_args()
-    rho_g = 997.0 * 9.81
+    out = Path(args.out)
     rows = []
-    for source in SOURCE_TERMS:
-        res = run(case(source, args.l0, args.end, args.set))
-        t = res.diagnostics["time"]
-        late = t > t[-1] / 2
-        b = res.probes["bottom"][late]
-        err = hydrostatic_profile_error(res.state.position, res.state.pressure, res.model.kind, DEPTH, args.l0,
-                                        rho_g, (0.1, 0.3))
-        rows.append({"source": source, "l0": args.l0, "bottom_over_rho_g_H": float(b.mean() / (rho_g * DEPTH)),
-                     "bottom_std_over_mean": float(b.std() / b.mean()), "profile_mean_error": float(err.mean()),
-                     "profile_max_error": float(np.abs(err).max()),
+    for source in SOURCES:
+        res = run(case(source, args.l0, args.end, args.set), out / source)
+        e = hydrostatic_errors(res.path, DEPTH, (0.1, 0.3))
+        late = res.diagnostics["time"] > res.diagnostics["time"][-1] / 2
+        rows.append({"source": source, "l0": args.l0, "bottom_over_rho_g_H": e["bottom"],
+                     "bottom_std_over_mean": e["bottom_std"], "profile_mean_error": e["profile_mean"],
+                     "profile_max_error": e["profile_max"],
                      "level_over_H": float(res.probes["level"][late].mean() / DEPTH),
                      "max_speed": float(res.diagnostics["max_speed"].max()),
                      "escaped": int(res.diagnostics["escaped"].max()),

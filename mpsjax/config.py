@@ -78,6 +78,9 @@ class PressureConfig:
     max_iterations: int = _spec(1000, lo=1, doc="PCG iteration cap per step")
     max_failed_steps: int = _spec(5, lo=1, doc="stop after this many consecutive unconverged PPE solves")
     clamp_negative: bool = _spec(True, doc="set negative pressure to 0")
+    gradient: str = _spec("corrected", choices=("minimum", "corrected", "plain"),
+                          doc="pressure gradient: p_j - min(p) (Koshizuka et al. 1998), the same with a "
+                              "corrective matrix (first-order exact, Khayyer & Gotoh 2011), or p_j - p_i")
 
 
 @dataclass(frozen=True)
@@ -305,6 +308,9 @@ def _validate(cfg: Config) -> None:
         raise ConfigError(f"time.dt: {cfg.time.dt} must be smaller than time.end ({cfg.time.end})")
     if cfg.time.output_every < cfg.time.dt:
         raise ConfigError(f"time.output_every: {cfg.time.output_every} must be >= time.dt ({cfg.time.dt})")
+    if cfg.precision == "float32" and cfg.pressure.tolerance < 1e-5:
+        raise ConfigError(f"pressure.tolerance: {cfg.pressure.tolerance:g} is below what a float32 PCG can reach "
+                          "(its true residual stalls near 1e-6); use >= 1e-5 with precision float32, or float64")
     k = cfg.kernel
     if not (k.re_pnd <= k.re_lap and k.re_grad <= k.re_lap):
         raise ConfigError(f"kernel.re_lap: {k.re_lap} must be the largest radius (>= re_pnd, re_grad)")

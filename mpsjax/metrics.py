@@ -262,3 +262,27 @@ def hydrostatic_profile_error(position: np.ndarray, pressure: np.ndarray, kind: 
     sel = ((np.asarray(kind) == 0) & (pos[:, 0] >= x_range[0]) & (pos[:, 0] <= x_range[1])
            & (pos[:, 1] < depth - 2 * l0))
     return (p[sel] - rho_g * (depth - l0 / 2 - pos[sel, 1])) / (rho_g * depth)
+
+
+def hydrostatic_errors(path, depth: float, x_range: tuple[float, float], probe: str = "bottom") -> dict[str, float]:
+    """Hydrostatic check of a result.h5 over the second half of the run, relative to rho g H.
+
+    `bottom`: time mean of the probe; `bottom_std`: its std/mean; `profile_mean` / `profile_max`: mean and largest
+    |error| of `hydrostatic_profile_error` over the snapshots of the second half (fluid particles in x_range).
+    """
+    from mpsjax.io import read_result, read_snapshot
+
+    res = read_result(path)
+    rho_g = float(res.attrs["rho"]) * float(res.attrs["g"])
+    l0 = float(res.attrs["particle_spacing"])
+    t, p = res.probes[probe]
+    late = t > t[-1] / 2
+    errs = []
+    for name, ts in zip(res.snapshot_names, res.snapshot_times, strict=True):
+        if ts > t[-1] / 2:
+            snap = read_snapshot(path, name)
+            errs.append(hydrostatic_profile_error(snap["position"], snap["pressure"], snap["kind"], depth, l0,
+                                                  rho_g, x_range))
+    err = np.concatenate(errs)
+    return {"bottom": float(p[late].mean() / (rho_g * depth)), "bottom_std": float(p[late].std() / p[late].mean()),
+            "profile_mean": float(err.mean()), "profile_max": float(np.abs(err).max()), "snapshots": len(errs)}

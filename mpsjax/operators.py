@@ -49,3 +49,17 @@ def divergence(u: jnp.ndarray, pairs: Pairs, weights: jnp.ndarray, n0: float) ->
 def neighbour_count(pairs: Pairs, radius: float) -> jnp.ndarray:
     """Number of neighbours closer than `radius` (for the neighbour-count free-surface criterion)."""
     return jnp.sum(pairs.r < radius, axis=1)
+
+
+def corrective_matrix(pairs: Pairs, weights: jnp.ndarray, n0: float) -> jnp.ndarray:
+    """Inverse of C_i = d/n0 sum_j w_ij e_ij e_ij^T (identity on a full lattice), for a first-order exact gradient.
+
+    Rows whose C_i is near singular (fewer than d independent neighbour directions) get the identity.
+    """
+    dim = pairs.xij.shape[-1]
+    e = pairs.xij / jnp.where(pairs.valid, pairs.r, 1.0)[..., None]
+    c = (dim / n0) * jnp.einsum("ik,ika,ikb->iab", weights, e, e)
+    det = jnp.linalg.det(c)
+    ok = det > 1e-3 * 1.0
+    eye = jnp.broadcast_to(jnp.eye(dim, dtype=c.dtype), c.shape)
+    return jnp.where(ok[:, None, None], jnp.linalg.inv(jnp.where(ok[:, None, None], c, eye)), eye)

@@ -21,7 +21,7 @@ from mpsjax.geometry import DUMMY, FLUID
 from mpsjax.kernel import weight
 from mpsjax.model import Model, Params, ParticleState
 from mpsjax.neighbors import gather, pair_geometry
-from mpsjax.operators import divergence, gradient, laplacian, neighbour_count, number_density
+from mpsjax.operators import corrective_matrix, divergence, gradient, laplacian, neighbour_count, number_density
 
 
 @jax.tree_util.register_dataclass
@@ -98,8 +98,13 @@ def make_step(model: Model) -> Callable:
             p = jnp.maximum(p, 0.0)
         # 4. corrector with the minimum-pressure gradient (dummies excluded)
         w_g = jnp.where(carrier_j, weight(ps.r, re_g), 0.0)
-        p_min = jnp.minimum(p, jnp.min(jnp.where(w_g > 0, gather(p, ps.idx), jnp.inf), axis=1))
-        grad_p = gradient(p, ps, w_g, n0_g, phi_ref=p_min)
+        if pc.gradient == "plain":
+            p_ref = p
+        else:
+            p_ref = jnp.minimum(p, jnp.min(jnp.where(w_g > 0, gather(p, ps.idx), jnp.inf), axis=1))
+        grad_p = gradient(p, ps, w_g, n0_g, phi_ref=p_ref)
+        if pc.gradient == "corrected":
+            grad_p = jnp.einsum("iab,ib->ia", corrective_matrix(ps, w_g, n0_g), grad_p)
         du = jnp.where(fluid[:, None], -(dt / rho) * grad_p, 0.0)
         position = r_star + dt * du
         velocity = u_star + du

@@ -36,6 +36,9 @@ BAD = [
     ("spacing-negative", {"particle_spacing": -0.005}, [], ["particle_spacing", "out of range", "> 0"]),
     ("spacing-too-coarse", {"particle_spacing": 0.2}, [], ["particle_spacing", "must be <= 0.15"]),
     ("dt-zero", {"time": {"dt": 0.0}}, [], ["time.dt", "out of range", "> 0"]),
+    ("float32-tolerance-too-tight", {"precision": "float32", "pressure": {"tolerance": 1e-8}}, [],
+     ["pressure.tolerance", "float32", ">= 1e-5"]),
+    ("unknown-gradient", {"pressure": {"gradient": "lsmps"}}, [], ["pressure.gradient", "minimum", "corrected"]),
     ("dt-negative", {"time": {"dt": -1.0e-4}}, [], ["time.dt", "out of range", "> 0"]),
     ("end-zero", {"time": {"end": 0}}, [], ["time.end", "out of range", "> 0"]),
     ("end-negative", {"time": {"end": -1.0}}, [], ["time.end", "out of range", "> 0"]),
@@ -153,7 +156,8 @@ def test_to_yaml_round_trip(source):
 
 def test_to_yaml_round_trip_non_defaults():
     cfg = load_config(HYDROSTATIC, ["column_width=0.5", "probes.surge_front=true", "pressure.source=O-PND",
-                                    "precision=float32", "collision.enabled=false", "probes.pressure.1.method=kernel"])
+                                    "precision=float32", "pressure.tolerance=1e-5", "collision.enabled=false",
+                                    "probes.pressure.1.method=kernel"])
     assert load_config(yaml.safe_load(to_yaml(cfg))) == cfg
 
 

@@ -5,7 +5,7 @@ import pytest
 
 import mpsjax  # noqa: F401
 from mpsjax.config import load_config
-from mpsjax.metrics import hydrostatic_profile_error
+from mpsjax.metrics import hydrostatic_errors
 from mpsjax.simulate import run
 
 L0 = 0.02
@@ -25,40 +25,23 @@ SOURCES = ["O-PND", "P-PND", "O-PND-DF", "P-PND-DF"]
 
 
 @pytest.fixture(scope="module")
-def runs():
-    return {source: run(_case(source)) for source in SOURCES}
-
-
-def _errors(res):
-    """Time-mean bottom pressure and mean/max profile error (fluid, tank middle), relative to rho g H."""
-    rho_g = 997.0 * 9.81
-    t = res.diagnostics["time"]
-    late = t > t[-1] / 2
-    bottom = res.probes["bottom"][late].mean() / (rho_g * DEPTH)
-    err = hydrostatic_profile_error(res.state.position, res.state.pressure, res.model.kind, DEPTH, L0, rho_g,
-                                    (0.1, 0.3))
-    return bottom, float(np.mean(err)), float(np.max(np.abs(err)))
+def runs(tmp_path_factory):
+    out = tmp_path_factory.mktemp("hydro")
+    return {source: run(_case(source), out / source) for source in SOURCES}
 
 
 @pytest.mark.parametrize("source", SOURCES)
-def test_hydrostatic_tank_stays_in_place_with_pressure_near_rho_g_h(runs, source):
-    """Regression bounds of the current solver (README, 'Hydrostatic'): bottom within 6 %, profile mean within 10 %."""
+def test_hydrostatic_pressure_is_within_2_percent_of_rho_g_h(runs, source):
+    """Second half of 1.5 s: bottom within 2 % of rho g H, profile within 3 % (mean over snapshots)."""
     res = runs[source]
+    e = hydrostatic_errors(res.path, DEPTH, (0.1, 0.3))
+    assert e["snapshots"] >= 10
+    assert abs(e["bottom"] - 1.0) < 0.02
+    assert abs(e["profile_mean"]) < 0.03
     d = res.diagnostics
-    bottom, mean_err, _ = _errors(res)
-    assert abs(bottom - 1.0) < 0.06
-    assert abs(mean_err) < 0.10
     assert int(d["escaped"].max()) == 0
     assert d["ppe_converged"].all()
-    assert d["max_speed"].max() < 0.25 * np.sqrt(9.81 * DEPTH)
-
-
-@pytest.mark.xfail(strict=True, reason="open in issue 2: the time-mean bottom pressure is 4-5 % above rho g H "
-                                       "once the initial square lattice has rearranged (README, 'Hydrostatic')")
-@pytest.mark.parametrize("source", SOURCES)
-def test_hydrostatic_pressure_meets_the_2_percent_target(runs, source):
-    bottom, mean_err, _ = _errors(runs[source])
-    assert abs(bottom - 1.0) < 0.02 and abs(mean_err) < 0.03
+    assert d["max_speed"].max() < 0.15 * np.sqrt(9.81 * DEPTH)
 
 
 def test_neighbour_overflow_is_detected_and_the_chunk_rerun():

@@ -77,3 +77,26 @@ def test_divergence_of_a_linear_velocity_field_is_exact():
     u = jnp.stack([2.0 * pos[:, 0] + pos[:, 1], -0.5 * pos[:, 1]], axis=1)  # div u = 1.5
     d = divergence(u, pairs, weight(pairs.r, 2.1 * l0), lattice_constants(2.1, l0).n0)
     assert float(d[c]) == pytest.approx(1.5, rel=1e-12)
+
+
+def test_corrected_gradient_is_exact_for_a_linear_field_at_a_free_surface():
+    from mpsjax.operators import corrective_matrix
+
+    pos, idx, c, l0 = _lattice()
+    keep = np.asarray(pos[:, 1]) <= 1e-12  # half lattice: the centre particle sits on the top row
+    pos_h = pos[keep]
+    old = np.where(keep)[0]
+    remap = np.full(len(pos) + 1, keep.sum())
+    remap[old] = np.arange(keep.sum())
+    idx_h = np.sort(remap[np.asarray(idx)[keep]], axis=1)
+    ch = int(remap[c])
+    pairs = pair_geometry(pos_h, jnp.asarray(idx_h))
+    n0 = lattice_constants(2.1, l0).n0
+    w = weight(pairs.r, 2.1 * l0)
+    phi = 3.0 * pos_h[:, 0] - 2.0 * pos_h[:, 1]
+    plain = gradient(phi, pairs, w, n0)
+    assert not np.allclose(plain[ch], [3.0, -2.0], rtol=0.05)  # the truncated kernel underestimates it
+    corrected = jnp.einsum("iab,ib->ia", corrective_matrix(pairs, w, n0), plain)
+    assert np.allclose(corrected[ch], [3.0, -2.0], rtol=1e-10)
+    full = pair_geometry(pos, idx)  # and the correction is the identity on the full lattice
+    assert np.allclose(corrective_matrix(full, weight(full.r, 2.1 * l0), n0)[c], np.eye(2), atol=1e-12)
