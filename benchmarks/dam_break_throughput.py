@@ -2,9 +2,9 @@
 
     python benchmarks/dam_break_throughput.py --l0 0.01,0.005,0.0025 --end 0.2
 
-Each size runs `mpsjax.simulate.run` from t = 0 to --end with the default settings (P-PND-DF, dt = 2.5e-4 s,
-PCG tolerance 1e-6); the time of the first chunk (jit compilation) is excluded by timing a second,
-already-compiled run of the same case. Prints a Markdown table and writes benchmarks/results/throughput.json.
+Each size runs the jitted scan chunks of the default case (P-PND-DF, dt = 2.5e-4 s, PCG tolerance 1e-6) from
+t = 0 to --end; one chunk is run first to compile, then the timed run starts again from t = 0.
+Prints a Markdown table and writes benchmarks/results/throughput.json.
 """
 
 from __future__ import annotations
