@@ -1,4 +1,9 @@
-"""Command-line interface: `mpsjax run [CONFIG] [--set KEY=VALUE ...] [--out DIR]`, `mpsjax plot RESULT.h5`."""
+"""Command-line interface.
+
+    mpsjax run [CONFIG] [--set KEY=VALUE ...] [--out DIR]
+    mpsjax sweep [CONFIG] --param KEY=V1,V2,... [--set KEY=VALUE ...] [--out DIR]
+    mpsjax plot RESULT.h5
+"""
 
 from __future__ import annotations
 
@@ -69,6 +74,68 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def _parse_param(text: str) -> tuple[str, list[str]]:
+    if "=" not in text:
+        raise ConfigError(f"--param {text!r} must look like KEY=V1,V2,...")
+    key, values = text.split("=", 1)
+    vals = [v.strip() for v in values.split(",") if v.strip()]
+    if not key.strip() or not vals:
+        raise ConfigError(f"--param {text!r} must look like KEY=V1,V2,... with at least one value")
+    return key.strip(), vals
+
+
+def _parse_window(text: str) -> tuple[float, float]:
+    try:
+        a, b = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--window {text!r} must be two numbers TAU0,TAU1") from None
+    if not b > a:
+        raise ConfigError(f"--window {text!r}: TAU1 must be larger than TAU0")
+    return a, b
+
+
+def _cmd_sweep(args) -> int:
+    from mpsjax.simulate import _plan
+    from mpsjax.sweep import is_batchable, member_configs, sweep
+
+    try:
+        key, values = _parse_param(args.param)
+        window = _parse_window(args.window)
+        cfgs = member_configs(args.config, key, values, args.set or [])
+        batchable = is_batchable(key, cfgs)
+        if args.batched and not batchable:
+            raise ConfigError(f"{key}: cannot be batched; only parameters that keep the particle set can")
+    except ConfigError as exc:
+        print(f"mpsjax: invalid sweep: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path("out") / f"{cfgs[0].case}_sweep"
+    batched = batchable and not args.sequential
+    how = ("as one batched (vmap) computation" if batched else
+           "one after another (" + ("--sequential" if batchable else f"{key} changes the model") + ")")
+    n_total = sum(_plan(c)[0] for c in cfgs)
+    print(f"mpsjax: sweep of {key} over {', '.join(values)} ({len(values)} members, {n_total} steps in all), "
+          f"run {how}; output {out}/summary.csv")
+    prog = _Progress(n_total, max(c.time.end for c in cfgs), enabled=not args.quiet)
+    t0 = time.perf_counter()
+    try:
+        res = sweep(args.config, key, values, overrides=args.set or [], out_dir=out, progress=prog,
+                    batched=batched, probe=args.probe, window=window)
+    except ConfigError as exc:
+        prog.close()
+        print(f"mpsjax: invalid sweep: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        prog.close()
+    print(f"mpsjax: done in {time.perf_counter() - t0:.1f} s ({res.mode}, {res.devices} device(s))")
+    for m in res.members:
+        sc = m.scores
+        print(f"  {key}={m.value}: {m.status}, NRMSD {sc.get('nrmsd', float('nan')):.3f}, "
+              f"peak Cp {sc.get('peak_cp', float('nan')):.2f} at tau {sc.get('peak_tau', float('nan')):.2f}, "
+              f"oscillation {sc.get('oscillation', float('nan')):.4f}" + (f" -- {m.message}" if m.message else ""))
+    print(f"mpsjax: wrote {res.summary}")
+    return 0 if all(m.status == "completed" for m in res.members) else 1
+
+
 def _cmd_plot(args) -> int:
     from mpsjax.plot import plot_result
 
@@ -91,6 +158,18 @@ def main(argv: list[str] | None = None) -> int:
     p_run.add_argument("--out", default=None, help="output folder (default: out/<case>)")
     p_run.add_argument("--quiet", action="store_true", help="no progress display")
     p_run.set_defaults(func=_cmd_run)
+    p_sw = sub.add_parser("sweep", help="run a case for several values of one parameter")
+    p_sw.add_argument("config", nargs="?", default=None, help="YAML case file (default: Lobovsky dam break)")
+    p_sw.add_argument("--param", required=True, metavar="KEY=V1,V2,...", help="swept key and its values")
+    p_sw.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key by dotted path")
+    p_sw.add_argument("--out", default=None, help="output folder (default: out/<case>_sweep)")
+    mode = p_sw.add_mutually_exclusive_group()
+    mode.add_argument("--sequential", action="store_true", help="run members one after another")
+    mode.add_argument("--batched", action="store_true", help="fail unless the members can be batched")
+    p_sw.add_argument("--probe", default=None, help="pressure probe scored in summary.csv (default: first with data)")
+    p_sw.add_argument("--window", default="3,5", help="tau window TAU0,TAU1 of NRMSD and oscillation (default 3,5)")
+    p_sw.add_argument("--quiet", action="store_true", help="no progress display")
+    p_sw.set_defaults(func=_cmd_sweep)
     p_plot = sub.add_parser("plot", help="write PNG figures of a result.h5")
     p_plot.add_argument("result", help="path to result.h5")
     p_plot.add_argument("--times", default=None, help="comma-separated snapshot times (s)")

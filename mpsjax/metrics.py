@@ -286,3 +286,29 @@ def hydrostatic_errors(path, depth: float, x_range: tuple[float, float], probe: 
     err = np.concatenate(errs)
     return {"bottom": float(p[late].mean() / (rho_g * depth)), "bottom_std": float(p[late].std() / p[late].mean()),
             "profile_mean": float(err.mean()), "profile_max": float(np.abs(err).max()), "snapshots": len(errs)}
+
+
+def score_pressure(t: np.ndarray, p: np.ndarray, *, rho: float, g: float, height: float,
+                   reference: str | None = None, window: tuple[float, float] = (3.0, 5.0),
+                   cutoff_period: float = 0.1) -> dict[str, float]:
+    """Scores of one wall-pressure series in Cp(tau): NRMSD against `reference` (a tau,cp csv) over `window`,
+    the oscillation measure over `window` (cutoff in tau), the peak Cp and its tau, and the first tau where
+    Cp reaches 0.5. Values that cannot be computed (no reference, window not covered) are nan."""
+    ta, cp = tau(t, g, height), pressure_coefficient(p, rho, g, height)
+    out = {"nrmsd": float("nan"), "nrmsd_max": float("nan"), "oscillation": float("nan"),
+           "peak_cp": float("nan"), "peak_tau": float("nan"), "impact_tau": float("nan")}
+    if ta.size == 0:
+        return out
+    finite = np.isfinite(cp)
+    if finite.any():
+        k = int(np.argmax(np.where(finite, cp, -np.inf)))
+        out["peak_cp"], out["peak_tau"] = float(cp[k]), float(ta[k])
+    out["impact_tau"] = first_impact_time(ta, cp, 0.5)
+    covered = ta.size >= 3 and ta[0] <= window[0] and ta[-1] >= window[1] - float(np.median(np.diff(ta)))
+    if not covered:
+        return out
+    if reference is not None:
+        err = nrmsd(ta, cp, *load_reference(reference), window)
+        out["nrmsd"], out["nrmsd_max"] = err["range"], err["max"]
+    out["oscillation"] = oscillation_measure(ta, cp, window, cutoff_period)
+    return out

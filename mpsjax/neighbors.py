@@ -79,3 +79,21 @@ class NeighborSearch:
 
     def update(self, position: jnp.ndarray, nbrs: partition.NeighborList) -> partition.NeighborList:
         return nbrs.update(position - jnp.asarray(self.origin, position.dtype))
+
+    def rebuild(self, position: jnp.ndarray, nbrs: partition.NeighborList) -> partition.NeighborList:
+        """Rebuild the table at `position` unconditionally, keeping its capacities (jittable)."""
+        forced = nbrs.set(reference_position=jnp.full_like(nbrs.reference_position, jnp.inf))
+        return self.update(position, forced)
+
+    def update_batch(self, position: jnp.ndarray, nbrs: partition.NeighborList,
+                     active: jnp.ndarray) -> partition.NeighborList:
+        """Update a batch of tables (leading axis), each member deciding for itself as `update` does.
+
+        A `lax.map` over members, not a `vmap`: under `vmap` jax-md's `cond` becomes a select that rebuilds
+        every table at every step. Inactive members (frozen by the caller) are not rebuilt.
+        """
+        def one(args):
+            x, nb, act = args
+            return jax.lax.cond(act, lambda n: self.update(x, n), lambda n: n, nb)
+
+        return jax.lax.map(one, (position, nbrs, active))

@@ -84,22 +84,7 @@ def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | Non
     n_total, per_chunk = _plan(cfg)
     nbrs = model.search.allocate(state.position, extra_capacity=extra_capacity)
     chunks: dict[int, Callable] = {}
-    writer = None
-    path = None
-    if out_dir is not None:
-        from mpsjax.io import ResultWriter
-
-        path = Path(out_dir) / "result.h5"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        probes = {name: {"units": u, "kind": k, **a} for name, u, k, a in
-                  zip(model.probes.names, model.probes.units, model.probes.kinds, model.probes.attrs, strict=True)}
-        attrs = {"rho": cfg.fluid.density, "g": cfg.fluid.gravity, "particle_spacing": cfg.particle_spacing,
-                 "dt": cfg.time.dt, "reference_height": cfg.reference_height, "case": cfg.case,
-                 "n_particles": model.n_particles, "n_fluid": model.n_fluid, "source": cfg.pressure.source}
-        if cfg.column_width is not None:
-            attrs["column_width"] = cfg.column_width
-        writer = ResultWriter(path, attrs=attrs, config_yaml=to_yaml(cfg), probes=probes, dim=model.dim)
-        _snapshot(writer, model, state)
+    writer, path = open_writer(model, state, out_dir) if out_dir is not None else (None, None)
     all_diags: list[dict] = []
     realloc = 0
     fail_run = 0
@@ -152,6 +137,26 @@ def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | Non
     probes_out = {name: diag["probes"][:, i] for i, name in enumerate(model.probes.names)} if diag else {}
     return RunResult(model=model, state=state, diagnostics=diag, probes=probes_out, wall_time=wall,
                      reallocations=realloc, path=path)
+
+
+def open_writer(model: Model, state: ParticleState, out_dir: str | Path, cfg: Config | None = None):
+    """Create DIR/result.h5 (+ .xmf) with the case attributes, config and initial snapshot; `cfg` defaults to
+    the model's (a batched sweep member passes its own, which differs only in a parameter)."""
+    from mpsjax.io import ResultWriter
+
+    cfg = model.cfg if cfg is None else cfg
+    path = Path(out_dir) / "result.h5"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    probes = {name: {"units": u, "kind": k, **a} for name, u, k, a in
+              zip(model.probes.names, model.probes.units, model.probes.kinds, model.probes.attrs, strict=True)}
+    attrs = {"rho": cfg.fluid.density, "g": cfg.fluid.gravity, "particle_spacing": cfg.particle_spacing,
+             "dt": cfg.time.dt, "reference_height": cfg.reference_height, "case": cfg.case,
+             "n_particles": model.n_particles, "n_fluid": model.n_fluid, "source": cfg.pressure.source}
+    if cfg.column_width is not None:
+        attrs["column_width"] = cfg.column_width
+    writer = ResultWriter(path, attrs=attrs, config_yaml=to_yaml(cfg), probes=probes, dim=model.dim)
+    _snapshot(writer, model, state)
+    return writer, path
 
 
 def _append(writer, model: Model, d: dict) -> None:

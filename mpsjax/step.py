@@ -43,8 +43,23 @@ class StepDiagnostics:
     probes: jnp.ndarray  # (n_probes,)
 
 
-def make_step(model: Model) -> Callable:
-    """Build the step function of a model; every choice is resolved here, outside jit."""
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Prediction:
+    """Explicit part of a step: predicted velocity and position, and n^t where the source term needs it."""
+
+    u_star: jnp.ndarray
+    r_star: jnp.ndarray
+    n_t: jnp.ndarray | None
+
+
+def make_stages(model: Model) -> tuple[Callable, Callable]:
+    """The two halves of a step around the neighbour update, every choice resolved here, outside jit.
+
+    predict(state, nbrs, params) -> Prediction (explicit part at r^t);
+    project(state, prediction, nbrs, params) -> (state, diagnostics) with `nbrs` already updated at r*.
+    Splitting lets a batched step do one neighbour decision for the whole batch (see `make_batched_step`).
+    """
     cfg = model.cfg
     dtype = model.dtype
     kind = jnp.asarray(model.kind)
@@ -60,20 +75,25 @@ def make_step(model: Model) -> Callable:
     hydrostatic_dummies = pc.dummy_term == "hydrostatic"
     lower = jnp.asarray(model.lower, dtype)
     upper = jnp.asarray(model.upper, dtype)
-    search = model.search
     probes = model.probes
 
-    def step(state: ParticleState, nbrs, params: Params):
-        dt, rho = params.dt, params.density
-        gvec = jnp.zeros(model.dim, dtype).at[-1].set(-params.gravity)
-        # 1. explicit part at r^t
+    def gravity_vector(params):
+        return jnp.concatenate([jnp.zeros(model.dim - 1, dtype), -params.gravity[None]])
+
+    def predict(state: ParticleState, nbrs, params: Params) -> Prediction:
+        dt = params.dt
         pt = pair_geometry(state.position, nbrs.idx)
         n_t = number_density(weight(pt.r, re_n)) if source.pnd == "n^t" else None
         visc = params.viscosity * laplacian(state.velocity, pt, weight(pt.r, re_l), n0_l, lam0)
-        u_star = jnp.where(fluid[:, None], state.velocity + dt * (visc + gvec), state.velocity)
+        u_star = jnp.where(fluid[:, None], state.velocity + dt * (visc + gravity_vector(params)), state.velocity)
         r_star = jnp.where(fluid[:, None], state.position + dt * u_star, state.position)
+        return Prediction(u_star=u_star, r_star=r_star, n_t=n_t)
+
+    def project(state: ParticleState, pred: Prediction, nbrs, params: Params):
+        dt, rho = params.dt, params.density
+        gvec = gravity_vector(params)
+        u_star, r_star = pred.u_star, pred.r_star
         # 2. geometry at r*
-        nbrs = search.update(r_star, nbrs)
         ps = pair_geometry(r_star, nbrs.idx)
         if col.enabled:
             u_star = collide(u_star, ps, fluid, col.distance * l0, col.restitution)
@@ -81,7 +101,7 @@ def make_step(model: Model) -> Callable:
         surface = model.is_surface(n_star, neighbour_count(ps, re_l)) & carrier
         unknown = carrier & ~surface
         # 3. PPE
-        n_src = n_star if source.pnd == "n*" else n_t
+        n_src = n_star if source.pnd == "n*" else pred.n_t
         div = divergence(u_star, ps, weight(ps.r, re_g), n0_g) if source.uses_divergence else None
         s = source(params, l0, n_src, n0_n, div)
         carrier_j = gather(carrier, ps.idx, fill=False)
@@ -121,7 +141,46 @@ def make_step(model: Model) -> Callable:
             overflow=nbrs.did_buffer_overflow != 0, worst=worst, worst_position=position[worst],
             probes=probes.evaluate(position, p, kind, params.gravity, rho),
         )
+        return new, diag
+
+    return predict, project
+
+
+def make_step(model: Model) -> Callable:
+    """One step (state, nbrs, params) -> (state, nbrs, diagnostics): predict, neighbour update at r*, project."""
+    predict, project = make_stages(model)
+    search = model.search
+
+    def step(state: ParticleState, nbrs, params: Params):
+        pred = predict(state, nbrs, params)
+        nbrs = search.update(pred.r_star, nbrs)
+        new, diag = project(state, pred, nbrs, params)
         return new, nbrs, diag
+
+    return step
+
+
+def make_batched_step(model: Model) -> Callable:
+    """One step of a batch of members (leading axis), each with its own state, table and params.
+
+    `active` (B,) bool freezes members that have no step left in this chunk. The neighbour decision is taken
+    once for the batch (`NeighborSearch.update_batch`): under a plain `vmap` jax-md's per-member `cond` turns
+    into a select that rebuilds every table at every step.
+    """
+    predict, project = make_stages(model)
+    search = model.search
+
+    def step(states: ParticleState, nbrs, params: Params, active: jnp.ndarray):
+        pred = jax.vmap(predict)(states, nbrs, params)
+        new_nbrs = search.update_batch(pred.r_star, nbrs, active)
+        new, diag = jax.vmap(project)(states, pred, new_nbrs, params)
+
+        def keep(a, b):
+            return jnp.where(active.reshape(active.shape + (1,) * (a.ndim - 1)), a, b)
+
+        new = jax.tree.map(keep, new, states)
+        new_nbrs = jax.tree.map(keep, new_nbrs, nbrs)
+        return new, new_nbrs, diag
 
     return step
 
@@ -138,5 +197,25 @@ def make_chunk(model: Model, n_steps: int) -> Callable:
 
         (state, nbrs), diags = jax.lax.scan(body, (state, nbrs), None, length=n_steps)
         return state, nbrs, diags
+
+    return chunk
+
+
+def make_batched_chunk(model: Model, n_steps: int) -> Callable:
+    """`lax.scan` of up to `n_steps` batched steps: (states, nbrs, params, n_active) -> (states, nbrs, diags).
+
+    Member b takes n_active[b] <= n_steps steps and is frozen for the rest; diagnostics are stacked as
+    (n_steps, B, ...), rows past a member's n_active repeat nothing meaningful and are dropped by the driver.
+    """
+    step = make_batched_step(model)
+
+    def chunk(states, nbrs, params, n_active):
+        def body(carry, k):
+            st, nb = carry
+            st, nb, d = step(st, nb, params, k < n_active)
+            return (st, nb), d
+
+        (states, nbrs), diags = jax.lax.scan(body, (states, nbrs), jnp.arange(n_steps))
+        return states, nbrs, diags
 
     return chunk

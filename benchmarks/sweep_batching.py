@@ -1,0 +1,69 @@
+"""Wall time of a 4-member sweep run as one batched computation against the same members run one by one
+(each `simulate.run` compiles its own step, as separate `mpsjax run` calls would), in one process.
+
+    python benchmarks/sweep_batching.py --out benchmarks/results
+    python benchmarks/sweep_batching.py --case lobovsky --l0 0.01 --end 0.1 --out benchmarks/results
+
+Writes DIR/sweep_batching_<case>.json with both wall times, their ratio and the largest probe difference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+
+from mpsjax.config import load_config
+from mpsjax.simulate import run
+from mpsjax.sweep import sweep
+
+MINI = {"case": "mini_dam", "particle_spacing": 0.01, "reference_height": 0.24,
+        "tank": {"length": 0.4, "height": 0.3}, "fluid": {"blocks": [[0, 0, 0.12, 0.24]]},
+        "time": {"dt": 5e-4, "end": 0.25, "output_every": 0.025},
+        "probes": {"pressure": [{"name": "P1", "position": [0.4, 0.01]}]}}
+SWEEPS = {"time.dt": ["2.5e-4", "4e-4", "5e-4", "1e-3"], "pressure.c_s": ["1.5", "2", "2.5", "3"]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--case", choices=["mini", "lobovsky"], default="mini")
+    ap.add_argument("--l0", type=float, default=0.01)
+    ap.add_argument("--end", type=float, default=None)
+    ap.add_argument("--keys", default=",".join(SWEEPS), help="comma-separated swept keys")
+    ap.add_argument("--out", default="benchmarks/results")
+    args = ap.parse_args()
+    base = MINI if args.case == "mini" else None
+    over = [] if args.case == "mini" else [f"particle_spacing={args.l0}"]
+    if args.end is not None:
+        over.append(f"time.end={args.end}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    report = {"date": date.today().isoformat(), "machine": f"{platform.machine()} {platform.processor()}".strip(),
+              "cpus": os.cpu_count(), "case": args.case, "overrides": over, "sweeps": []}
+    for key in args.keys.split(","):
+        values = SWEEPS[key]
+        t0 = time.perf_counter()
+        res = sweep(base, key, values, overrides=over)
+        t_batched = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        singles = [run(load_config(base, [*over, f"{key}={v}"])) for v in values]
+        t_seq = time.perf_counter() - t0
+        pairs = zip(res.members, singles, strict=True)
+        diff = max(float(np.max(np.abs(m.probes["P1"] - s.probes["P1"]))) for m, s in pairs)
+        peak = max(float(np.max(np.abs(s.probes["P1"]))) for s in singles)
+        row = {"key": key, "values": values, "n_particles": res.members[0].n_particles,
+               "steps": [len(s.diagnostics["time"]) for s in singles], "batched_s": t_batched,
+               "sequential_s": t_seq, "ratio": t_batched / t_seq, "max_probe_diff_pa": diff, "probe_peak_pa": peak}
+        report["sweeps"].append(row)
+        print(json.dumps(row), flush=True)
+    (out / f"sweep_batching_{args.case}.json").write_text(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
