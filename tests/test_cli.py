@@ -201,3 +201,37 @@ def test_failed_run_keeps_a_readable_result(failed_run):
     assert res.snapshot_names == [f"{i:06d}" for i in range(step)]
     assert yaml.safe_load(res.config)["time"]["dt"] == 0.05
     assert not (out / "result.xmf.tmp").exists()
+
+
+def test_sweep_command_writes_a_summary_row_per_member(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    rc = main(["sweep", str(HYDROSTATIC), "--param", "pressure.c_s=1.5,3", *_sets(TINY), "--out", str(out),
+               "--quiet"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "as one batched (vmap) computation" in text
+    rows = (out / "summary.csv").read_text().splitlines()
+    assert rows[0].startswith("pressure.c_s,result,nrmsd,peak_cp,peak_tau,oscillation,wall_s")
+    assert len(rows) == 3 and rows[1].startswith("1.5,00_pressure.c_s=1.5/result.h5,")
+    for i, v in enumerate(["1.5", "3"]):
+        res = read_result(out / f"0{i}_pressure.c_s={v}" / "result.h5")
+        assert res.status == "completed" and len(res.probes["bottom"][0]) == N_STEPS
+
+
+@pytest.mark.parametrize("param,message", [
+    ("pressure.c_s", "KEY=V1,V2"),
+    ("pressure.c_s=", "at least one value"),
+    ("pressure.c_s=-1,2", "pressure.c_s"),
+    ("time.dtt=1e-3", "dtt"),
+])
+def test_sweep_command_rejects_bad_parameters(param, message, tmp_path, capsys):
+    rc = main(["sweep", str(HYDROSTATIC), "--param", param, *_sets(TINY), "--out", str(tmp_path / "s"), "--quiet"])
+    assert rc == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
+
+
+def test_sweep_command_refuses_to_batch_a_model_changing_key(tmp_path, capsys):
+    rc = main(["sweep", str(HYDROSTATIC), "--param", "particle_spacing=0.05,0.1", "--batched", *_sets(TINY[1:]),
+               "--out", str(tmp_path / "s"), "--quiet"])
+    assert rc == 2 and "cannot be batched" in capsys.readouterr().err
