@@ -2,6 +2,7 @@
 
     mpsjax run [CONFIG] [--set KEY=VALUE ...] [--out DIR]
     mpsjax sweep [CONFIG] --param KEY=V1,V2,... [--set KEY=VALUE ...] [--out DIR]
+    mpsjax calibrate [CONFIG] --data FILE.csv --probe NAME --param KEY --init VALUE --window TAU0,TAU1 --out DIR
     mpsjax plot RESULT.h5
 """
 
@@ -136,6 +137,51 @@ def _cmd_sweep(args) -> int:
     return 0 if all(m.status == "completed" for m in res.members) else 1
 
 
+def _cmd_calibrate(args) -> int:
+    from mpsjax.calibrate import (
+        CalibrationError,
+        CpData,
+        calibrate,
+        make_objective,
+        plot_calibration,
+        write_calibration,
+    )
+
+    try:
+        window = _parse_window(args.window)
+        if args.steps < 1:
+            raise ConfigError(f"--steps: {args.steps} must be at least 1")
+        if not args.init > 0:
+            raise ConfigError(f"--init: {args.init} must be positive")
+        cfg = load_config(args.config, [*(args.set or []), f"{args.param}={args.init}"])
+        data = CpData.from_csv(args.data, window)
+        obj = make_objective(cfg, [args.param], data, args.probe, mode=args.mode)
+    except ConfigError as exc:
+        print(f"mpsjax: invalid calibration: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    print(f"mpsjax: calibrating {args.param} from {args.init} against {args.data} at {args.probe}, tau in "
+          f"{window[0]}..{window[1]} ({len(data.tau)} samples), {obj.n_steps} steps per evaluation, "
+          f"{obj.mode}-mode gradient, Adam, up to {args.steps} iterations")
+    try:
+        loss0, t0, cp0 = obj.value([args.init])
+        cal = calibrate(obj, [args.init], steps=args.steps, learning_rate=args.lr,
+                        log=lambda line: print("mpsjax: " + line, flush=True))
+        loss1, t1, cp1 = obj.value(cal.value)
+    except CalibrationError as exc:
+        print(f"mpsjax: calibration failed: {exc}", file=sys.stderr)
+        return 1
+    scale = (cfg.fluid.gravity / cfg.reference_height) ** 0.5
+    path = write_calibration(out / "calibration.json", cal, {
+        "probe": args.probe, "data": str(args.data), "window": list(window), "mode": obj.mode,
+        "loss_initial": loss0, "loss_final": loss1, "evaluations": obj.evaluations})
+    pngs = plot_calibration(out, cal, data, {f"initial {args.init:g}": (t0 * scale, cp0),
+                                             f"fitted {cal.value[0]:.4g}": (t1 * scale, cp1)}, args.probe)
+    print(f"mpsjax: {args.param} = {cal.value[0]:.6g} (from {args.init:g}), loss {loss0:.4e} -> {loss1:.4e}")
+    print(f"mpsjax: wrote {path}, " + ", ".join(str(p) for p in pngs))
+    return 0
+
+
 def _cmd_plot(args) -> int:
     from mpsjax.plot import plot_result
 
@@ -170,6 +216,21 @@ def main(argv: list[str] | None = None) -> int:
     p_sw.add_argument("--window", default="3,5", help="tau window TAU0,TAU1 of NRMSD and oscillation (default 3,5)")
     p_sw.add_argument("--quiet", action="store_true", help="no progress display")
     p_sw.set_defaults(func=_cmd_sweep)
+    p_cal = sub.add_parser("calibrate", help="fit a parameter to measured Cp by gradient descent")
+    p_cal.add_argument("config", nargs="?", default=None, help="YAML case file (default: Lobovsky dam break)")
+    p_cal.add_argument("--data", required=True, help="csv with columns tau,cp")
+    p_cal.add_argument("--probe", required=True, help="pressure probe compared with the data")
+    p_cal.add_argument("--param", required=True, help="key to fit: pressure.c_s, pressure.gamma, fluid.viscosity, "
+                       "pressure.compressibility")
+    p_cal.add_argument("--init", required=True, type=float, help="initial value")
+    p_cal.add_argument("--window", required=True, help="tau window TAU0,TAU1 of the loss")
+    p_cal.add_argument("--steps", type=int, default=30, help="optimiser iterations (default 30)")
+    p_cal.add_argument("--lr", type=float, default=0.2, help="Adam learning rate on log(param) (default 0.2)")
+    p_cal.add_argument("--mode", choices=["forward", "reverse"], default=None,
+                       help="gradient mode (default: forward for up to 4 parameters)")
+    p_cal.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key by dotted path")
+    p_cal.add_argument("--out", required=True, help="output folder")
+    p_cal.set_defaults(func=_cmd_calibrate)
     p_plot = sub.add_parser("plot", help="write PNG figures of a result.h5")
     p_plot.add_argument("result", help="path to result.h5")
     p_plot.add_argument("--times", default=None, help="comma-separated snapshot times (s)")

@@ -8,6 +8,7 @@ into functions by the model builder, never inside the jitted step.
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -155,6 +156,9 @@ class Config:
 _LIST_ITEMS = {("probes", "pressure"): PressureProbeConfig, ("probes", "water_level"): WaterLevelConfig}
 
 
+_NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
+
+
 def _check_scalar(path: str, value: Any, ftype: Any, meta: dict) -> Any:
     origin = typing.get_origin(ftype)
     if origin in (typing.Union, types.UnionType):
@@ -169,6 +173,8 @@ def _check_scalar(path: str, value: Any, ftype: Any, meta: dict) -> Any:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{path}: expected an integer, got {value!r}")
     elif ftype is float:
+        if isinstance(value, str) and _NUMBER.fullmatch(value.strip()):
+            value = float(value)  # YAML 1.1 reads 1e-4 (no dot) as a string; the user means the number
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{path}: expected a number, got {value!r}")
         value = float(value)

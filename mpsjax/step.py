@@ -153,7 +153,7 @@ def make_step(model: Model) -> Callable:
 
     def step(state: ParticleState, nbrs, params: Params):
         pred = predict(state, nbrs, params)
-        nbrs = search.update(pred.r_star, nbrs)
+        nbrs = search.update(jax.lax.stop_gradient(pred.r_star), nbrs)  # the table is a constant of derivatives
         new, diag = project(state, pred, nbrs, params)
         return new, nbrs, diag
 
@@ -172,7 +172,7 @@ def make_batched_step(model: Model) -> Callable:
 
     def step(states: ParticleState, nbrs, params: Params, active: jnp.ndarray):
         pred = jax.vmap(predict)(states, nbrs, params)
-        new_nbrs = search.update_batch(pred.r_star, nbrs, active)
+        new_nbrs = search.update_batch(jax.lax.stop_gradient(pred.r_star), nbrs, active)
         new, diag = jax.vmap(project)(states, pred, new_nbrs, params)
 
         def keep(a, b):

@@ -209,3 +209,14 @@ def test_config_is_frozen():
     cfg = load_config(None)
     with pytest.raises(AttributeError):
         cfg.particle_spacing = 0.01  # type: ignore[misc]
+
+
+def test_yaml_scientific_notation_without_a_dot_is_a_number(tmp_path):
+    # YAML 1.1 reads 1e-10 as a string; a case file author means the number
+    path = tmp_path / "case.yaml"
+    path.write_text("pressure:\n  tolerance: 1e-10\n  compressibility: 4.5E-10\ntime:\n  dt: 2e-4\n")
+    cfg = load_config(path)
+    assert cfg.pressure.tolerance == 1e-10 and cfg.pressure.compressibility == 4.5e-10 and cfg.time.dt == 2e-4
+    path.write_text("pressure:\n  tolerance: 1e-10x\n")
+    with pytest.raises(ConfigError, match="pressure.tolerance: expected a number"):
+        load_config(path)

@@ -1,0 +1,314 @@
+"""Gradient-based calibration of simulation parameters (c_s, γ, ν, α) against a measured probe series.
+
+The loss is the mean squared error of Cp = p/(ρ g H) over a τ window, on the data's time base (the simulated
+series linearly interpolated to the data's τ). Its gradient runs through the whole time loop:
+
+- the PPE solve is differentiated implicitly (`ppe.solve` wraps PCG in `lax.custom_linear_solve`: one more
+  solve per step, no unrolled iterations);
+- the neighbour tables and the free-surface / Dirichlet flags are constants of the derivative (integer indices
+  and comparisons carry no tangent). The derivative is that of the flow with the current particle topology:
+  exact between rebuilds and surface-flag switches, blind to the jump when a particle enters or leaves the
+  surface set. For the short windows used here that is what finite differences see too (tests check it).
+
+Modes: "forward" (`jax.jvp`, one tangent per parameter, memory independent of the rollout length: the
+default for up to 4 parameters) and "reverse" (`jax.value_and_grad` over a scan of `jax.checkpoint`-ed chunks:
+memory grows with the number of chunks, not of steps; the default for more parameters).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time as _time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpsjax.config import Config, ConfigError
+from mpsjax.metrics import load_reference
+from mpsjax.model import Model, Params, build_model
+from mpsjax.step import make_chunk
+
+# config key -> Params field of the parameters a calibration may fit (all positive)
+CALIBRATABLE = {"pressure.c_s": "c_s", "pressure.gamma": "gamma", "fluid.viscosity": "viscosity",
+                "pressure.compressibility": "compressibility"}
+FORWARD_MODE_MAX_PARAMS = 4
+
+
+class CalibrationError(RuntimeError):
+    """A loss evaluation went wrong (non-finite values, PPE not converging); says which and where."""
+
+
+@dataclass(frozen=True)
+class CpData:
+    """Measured Cp samples inside the window, as τ and Cp (the case's reference height defines both)."""
+
+    tau: np.ndarray
+    cp: np.ndarray
+    window: tuple[float, float]
+
+    @classmethod
+    def from_arrays(cls, tau: np.ndarray, cp: np.ndarray, window: tuple[float, float]) -> CpData:
+        tau, cp = np.asarray(tau, np.float64), np.asarray(cp, np.float64)
+        keep = (tau >= window[0]) & (tau <= window[1]) & np.isfinite(tau) & np.isfinite(cp)
+        if keep.sum() < 2:
+            raise ConfigError(f"window: {window} holds {int(keep.sum())} data samples; need at least 2")
+        return cls(tau=tau[keep], cp=cp[keep], window=(float(window[0]), float(window[1])))
+
+    @classmethod
+    def from_csv(cls, path: str | Path, window: tuple[float, float]) -> CpData:
+        """A csv with a header naming columns `tau` and `cp` (any order, extra columns ignored)."""
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"data: no such file {path}")
+        with open(path) as fh:
+            header = [h.strip().lower() for h in fh.readline().split(",")]
+        if "tau" not in header or "cp" not in header:
+            raise ConfigError(f"data: {path} needs columns 'tau' and 'cp' in its header, found {header}")
+        tau, cp = load_reference(str(path)) if header[:2] == ["tau", "cp"] else _columns(path, header)
+        return cls.from_arrays(tau, cp, window)
+
+
+def _columns(path: Path, header: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    raw = np.genfromtxt(path, delimiter=",", skip_header=1)
+    return raw[:, header.index("tau")], raw[:, header.index("cp")]
+
+
+@dataclass
+class Objective:
+    """loss(values) and its gradient for a case, probe, data and parameter keys; jitted once, re-jitted only
+    when the neighbour table has to grow."""
+
+    model: Model
+    keys: tuple[str, ...]
+    data: CpData
+    probe: str
+    mode: str
+    n_steps: int
+    chunk_steps: int
+    _state0: object = None
+    _nbrs0: object = None
+    _params0: Params | None = None
+    _fns: dict = dataclasses.field(default_factory=dict)
+    _extra: int = 0
+    evaluations: int = 0
+
+    @property
+    def dt(self) -> float:
+        return float(self._params0.dt)
+
+    def params(self, values: Sequence[float]) -> Params:
+        return dataclasses.replace(self._params0, **{CALIBRATABLE[k]: jnp.asarray(v, self.model.dtype)
+                                                    for k, v in zip(self.keys, values, strict=True)})
+
+    def _rollout(self, params: Params):
+        """Probe series (n_chunks*chunk_steps, P) and health flags of one run from the initial state."""
+        chunk = make_chunk(self.model, self.chunk_steps)
+
+        def body(carry, _):
+            st, nb = carry
+            st, nb, d = chunk(st, nb, params)
+            flags = (jnp.any(d.overflow), jnp.all(d.finite), jnp.sum(~d.ppe_converged), jnp.sum(d.escaped))
+            return (st, nb), (d.probes, flags)
+
+        if self.mode == "reverse":
+            body = jax.checkpoint(body)
+        n_chunks = math.ceil(self.n_steps / self.chunk_steps)
+        _, (probes, flags) = jax.lax.scan(body, (self._state0, self._nbrs0), None, length=n_chunks)
+        overflow, finite, unconverged, escaped = flags
+        health = {"overflow": jnp.any(overflow), "finite": jnp.all(finite),
+                  "unconverged": jnp.sum(unconverged), "escaped": jnp.sum(escaped)}
+        return probes.reshape(-1, probes.shape[-1]), health
+
+    def _loss_of_params(self, params: Params):
+        probes, health = self._rollout(params)
+        i = self.model.probes.names.index(self.probe)
+        cfg = self.model.cfg
+        scale = 1.0 / (params.density * params.gravity * cfg.reference_height)
+        t = params.dt * jnp.arange(1, probes.shape[0] + 1)
+        t_data = jnp.asarray(self.data.tau) / jnp.sqrt(params.gravity / cfg.reference_height)
+        cp = jnp.interp(t_data, t, probes[:, i] * scale)
+        loss = jnp.mean((cp - jnp.asarray(self.data.cp)) ** 2)
+        return loss, (health, t, probes[:, i] * scale)
+
+    def _compiled(self, kind: str) -> Callable:
+        if kind not in self._fns:
+            def loss(values):
+                return self._loss_of_params(self.params(values))
+
+            if kind == "value":
+                fn = loss
+            elif self.mode == "forward":
+                def fn(values):
+                    basis = jnp.eye(values.shape[0], dtype=values.dtype)
+                    val, tangent, aux = jax.vmap(lambda e: jax.jvp(loss, (values,), (e,), has_aux=True),
+                                                 out_axes=(None, 0, None))(basis)
+                    return (val, aux), tangent
+            else:
+                def fn(values):
+                    return jax.value_and_grad(loss, has_aux=True)(values)
+            self._fns[kind] = jax.jit(fn)
+        return self._fns[kind]
+
+    def _call(self, kind: str, values: Sequence[float]):
+        v = jnp.asarray(values, self.model.dtype)
+        while True:
+            out = self._compiled(kind)(v)
+            health = (out if kind == "value" else out[0])[1][0]
+            if not bool(health["overflow"]):
+                break
+            self._extra += max(4, self._nbrs0.idx.shape[1] // 4)  # grow the table and redo the evaluation
+            self._nbrs0 = self.model.search.allocate(self._state0.position, extra_capacity=self._extra)
+            self._fns.clear()
+        self.evaluations += 1
+        if not bool(health["finite"]) or int(health["escaped"]) > 0:
+            raise CalibrationError(f"{dict(zip(self.keys, values, strict=True))}: the run blew up "
+                                   f"(non-finite values or {int(health['escaped'])} escaped particle-steps) "
+                                   f"within the first {self.n_steps} steps")
+        return out
+
+    def value(self, values: Sequence[float]) -> tuple[float, np.ndarray, np.ndarray]:
+        """Loss and the simulated (t, Cp) series at `values`."""
+        loss, (_, t, cp) = self._call("value", values)
+        return float(loss), np.asarray(t), np.asarray(cp)
+
+    def value_and_grad(self, values: Sequence[float]) -> tuple[float, np.ndarray]:
+        """Loss and d loss / d values (forward or reverse mode, as `mode`)."""
+        (loss, _), grad = self._call("grad", values)
+        return float(loss), np.asarray(grad)
+
+
+def make_objective(cfg: Config, keys: Sequence[str], data: CpData, probe: str, mode: str | None = None,
+                   chunk_steps: int | None = None) -> Objective:
+    """Objective over the steps that reach the end of the data window (not `time.end`)."""
+    keys = tuple(keys)
+    for k in keys:
+        if k not in CALIBRATABLE:
+            raise ConfigError(f"param: {k!r} cannot be calibrated; allowed: {', '.join(CALIBRATABLE)}")
+    if mode is None:
+        mode = "forward" if len(keys) <= FORWARD_MODE_MAX_PARAMS else "reverse"
+    if mode not in ("forward", "reverse"):
+        raise ConfigError(f"mode: {mode!r} must be 'forward' or 'reverse'")
+    names = [p.name for p in cfg.probes.pressure]
+    if probe not in names:
+        raise ConfigError(f"probe: no pressure probe {probe!r} in the case (have: {', '.join(names)})")
+    model, state, params = build_model(cfg)
+    t_end = data.window[1] / math.sqrt(cfg.fluid.gravity / cfg.reference_height)
+    n_steps = int(math.ceil(t_end / cfg.time.dt)) + 1
+    if chunk_steps is None:  # about sqrt(n) steps per chunk: balances stored carries against recomputation
+        chunk_steps = max(1, int(round(math.sqrt(n_steps))))
+    obj = Objective(model=model, keys=keys, data=data, probe=probe, mode=mode, n_steps=n_steps,
+                    chunk_steps=chunk_steps)
+    obj._state0, obj._params0 = state, params
+    obj._nbrs0 = model.search.allocate(state.position)
+    return obj
+
+
+@dataclass
+class Calibration:
+    keys: tuple[str, ...]
+    initial: np.ndarray
+    value: np.ndarray
+    history: list[dict]
+    wall_time: float
+
+
+def calibrate(objective: Objective, initial: Sequence[float], steps: int = 30, learning_rate: float = 0.2,
+              rtol: float = 1e-3, loss_tol: float = 0.0, log: Callable | None = print) -> Calibration:
+    """Adam (optax, b1 = 0.5 to damp the overshoot of a one-parameter valley) on log(parameter), so parameters
+    stay positive and steps are relative; the learning rate halves every 10 iterations.
+
+    Stops after `steps` iterations, when the loss is at most `loss_tol`, or once the relative parameter change
+    of an iteration is below `rtol` for 3 iterations in a row. The fitted value is the one of lowest loss seen.
+    `history` lists {iteration, value, loss, grad} of every evaluation.
+    """
+    import optax
+
+    x0 = np.asarray(initial, np.float64)
+    if np.any(x0 <= 0):
+        raise ConfigError(f"init: {x0.tolist()} must be positive")
+    opt = optax.adam(optax.exponential_decay(learning_rate, transition_steps=10, decay_rate=0.5), b1=0.5)
+    z = jnp.log(jnp.asarray(x0))
+    state = opt.init(z)
+    history: list[dict] = []
+    quiet = 0
+    t0 = _time.perf_counter()
+    for it in range(steps + 1):
+        x = np.exp(np.asarray(z))
+        loss, g = objective.value_and_grad(x)
+        history.append({"iteration": it, "value": x.tolist() if len(x) > 1 else float(x[0]), "loss": loss,
+                        "grad": g.tolist() if len(g) > 1 else float(g[0])})
+        if log is not None:
+            log(f"iteration {it:3d}: " + ", ".join(f"{k} = {v:.6g}" for k, v in zip(objective.keys, x, strict=True))
+                + f", loss = {loss:.6e}, d loss/d param = {np.array2string(g, precision=4)}")
+        if it == steps or quiet >= 3 or loss <= loss_tol:
+            break
+        updates, state = opt.update(jnp.asarray(g * x), state)  # chain rule: d loss / d log x = x d loss / d x
+        z_new = optax.apply_updates(z, updates)
+        quiet = quiet + 1 if float(jnp.max(jnp.abs(z_new - z))) < rtol else 0
+        z = z_new
+    best = min(history, key=lambda h: h["loss"])
+    value = np.atleast_1d(np.asarray(best["value"], np.float64))
+    return Calibration(keys=objective.keys, initial=x0, value=value, history=history,
+                       wall_time=_time.perf_counter() - t0)
+
+
+def write_calibration(path: str | Path, cal: Calibration, extra: dict | None = None) -> Path:
+    """DIR/calibration.json: param, initial, value (the fitted one: lowest loss seen), history."""
+    one = len(cal.keys) == 1
+    out = {"param": cal.keys[0] if one else list(cal.keys),
+           "initial": float(cal.initial[0]) if one else cal.initial.tolist(),
+           "value": float(cal.value[0]) if one else cal.value.tolist(),
+           "history": cal.history, "wall_s": cal.wall_time, **(extra or {})}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2))
+    return path
+
+
+def plot_calibration(out_dir: str | Path, cal: Calibration, data: CpData, fits: dict[str, tuple], probe: str,
+                     ) -> list[Path]:
+    """PNGs: loss and parameter against iteration; Cp(τ) of `fits` ({label: (tau, cp)}) against the data."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    it = [h["iteration"] for h in cal.history]
+    vals = np.array([np.atleast_1d(h["value"]) for h in cal.history])
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    a1.semilogy(it, [h["loss"] for h in cal.history], marker="o", ms=3)
+    a1.set_xlabel("iteration")
+    a1.set_ylabel("loss: mean squared Cp error")
+    for j, k in enumerate(cal.keys):
+        a2.plot(it, vals[:, j], marker="o", ms=3, label=k)
+    a2.set_xlabel("iteration")
+    a2.set_ylabel("parameter")
+    a2.legend()
+    for a in (a1, a2):
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    p1 = out / "calibration_history.png"
+    fig.savefig(p1, dpi=120)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.plot(data.tau, data.cp, color="0.5", lw=1.2, label="data")
+    for label, (tau, cp) in fits.items():
+        keep = (tau >= data.window[0] - 0.5) & (tau <= data.window[1] + 0.1)
+        ax.plot(tau[keep], cp[keep], lw=0.9, label=label)
+    ax.axvspan(*data.window, color="0.9", zorder=0)
+    ax.set_xlabel("τ = t √(g/H)")
+    ax.set_ylabel(f"Cp at {probe}")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    p2 = out / "calibration_fit.png"
+    fig.savefig(p2, dpi=120)
+    plt.close(fig)
+    return [p1, p2]
