@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mpsjax.calibrate import CpData, make_objective
+from mpsjax.calibrate import CalibrationError, CpData, make_objective
 from mpsjax.config import load_config
 
 CASE = {"case": "mini_dam", "particle_spacing": 0.01, "reference_height": 0.24,
@@ -33,7 +33,7 @@ STEPS_H = (1e-2, 1e-3, 1e-4, 1e-5)
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--windows", default="L:0.2,0.6;L:0.2,1.2;R:1.0,1.6;R:1.0,2.5;R:1.0,4.0",
+    ap.add_argument("--windows", default="L:0.2,0.6;L:0.2,1.2;R:1.0,1.6;R:1.0,2.5",
                     help="probe:tau0,tau1 windows separated by ';'")
     ap.add_argument("--out", default="experiments/results/gradient_window")
     args = ap.parse_args()
@@ -50,7 +50,11 @@ def main() -> None:
         fds = {}
         for h in STEPS_H:
             e = 3.0 * h
-            fds[h] = (obj.value([3.0 + e])[0] - obj.value([3.0 - e])[0]) / (2 * e)
+            try:
+                fds[h] = (obj.value([3.0 + e])[0] - obj.value([3.0 - e])[0]) / (2 * e)
+            except CalibrationError as exc:  # a perturbed run that blows up is a result too
+                print(f"{probe} tau {window} h={h:g}: {exc}", flush=True)
+                fds[h] = float("nan")
         row = {"probe": probe, "window": window, "steps": obj.n_steps, "loss": loss, "ad": float(g[0]),
                "fd": {str(h): v for h, v in fds.items()},
                "fd_rel_err": {str(h): abs(float(g[0]) - v) / abs(v) for h, v in fds.items()}}
