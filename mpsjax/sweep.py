@@ -64,6 +64,7 @@ class SweepResult:
     wall_time: float
     summary: Path | None
     devices: int
+    reallocations: int = 0  # neighbour-table re-allocations (each re-runs a chunk)
 
 
 def member_configs(base: Config | str | Path | dict | None, key: str, values: Sequence,
@@ -100,12 +101,13 @@ def _without(cfg: Config, section: str, name: str) -> dict:
 def sweep(base: Config | str | Path | dict | None, key: str, values: Sequence, *,
           overrides: Sequence[str] = (), out_dir: str | Path | None = None, progress: Callable | None = None,
           batched: bool | None = None, probe: str | None = None, window: tuple[float, float] = (3.0, 5.0),
-          devices: Sequence | None = None) -> SweepResult:
+          devices: Sequence | None = None, extra_capacity: int = 0) -> SweepResult:
     """Run the case `base` (+ `overrides`) for every value of `key`; see the module docstring.
 
     batched: None = batched whenever the key allows it; False forces one-after-another runs.
     probe: the pressure probe scored in the summary (default: the first with reference data, else the first).
     progress(step, n_total, time, ppe_iterations, particle_steps_per_s) is called after every chunk.
+    extra_capacity: slots added to (negative: removed from) the first neighbour table, as in `simulate.run`.
     A failing member is recorded (status 'failed', its message, its result.h5 kept up to the failure) and the
     others go on; SweepResult lists them all.
     """
@@ -119,9 +121,9 @@ def sweep(base: Config | str | Path | dict | None, key: str, values: Sequence, *
     devices = list(jax.devices() if devices is None else devices)
     t0 = _time.perf_counter()
     if mode == "batched":
-        _run_batched(members, key, dirs, progress, devices)
+        reallocations = _run_batched(members, key, dirs, progress, devices, extra_capacity)
     else:
-        _run_sequential(members, dirs, progress)
+        reallocations = _run_sequential(members, dirs, progress, extra_capacity)
     wall = _time.perf_counter() - t0
     probe_cfg = _summary_probe(cfgs[0], probe)
     for m in members:
@@ -131,17 +133,20 @@ def sweep(base: Config | str | Path | dict | None, key: str, values: Sequence, *
         summary = out / "summary.csv"
         _write_summary(summary, key, members, mode, out)
     return SweepResult(key=key, mode=mode, members=members, wall_time=wall, summary=summary,
-                       devices=len(devices) if mode == "batched" else 1)
+                       devices=len(devices) if mode == "batched" else 1, reallocations=reallocations)
 
 
-def _run_sequential(members: list[SweepMember], dirs: list, progress: Callable | None) -> None:
+def _run_sequential(members: list[SweepMember], dirs: list, progress: Callable | None,
+                    extra_capacity: int) -> int:
     totals = [_plan(m.cfg)[0] for m in members]
+    reallocations = 0
     for i, (m, d) in enumerate(zip(members, dirs, strict=True)):
         t0 = _time.perf_counter()
         member_progress = None if progress is None else partial(_offset_progress, progress, sum(totals[:i]),
                                                                 sum(totals))
         try:
-            res = run(m.cfg, d, progress=member_progress)
+            res = run(m.cfg, d, progress=member_progress, extra_capacity=extra_capacity)
+            reallocations += res.reallocations
             m.status, m.diagnostics, m.probes, m.path = "completed", res.diagnostics, res.probes, res.path
             m.n_particles = res.model.n_particles
         except SimulationError as exc:
@@ -155,6 +160,7 @@ def _run_sequential(members: list[SweepMember], dirs: list, progress: Callable |
                 m.diagnostics = {"time": next(iter(r.probes.values()))[0] if r.probes else np.zeros(0),
                                  **r.diagnostics}
         m.wall_time = _time.perf_counter() - t0
+    return reallocations
 
 
 def _offset_progress(progress: Callable, offset: int, total: int, step, _n, t, its, rate) -> None:
@@ -191,6 +197,9 @@ class _Batch:
         self.slots: list[int] = []
         self.states = self.nbrs = self.params = None
         self._init = (state, nbrs)
+        self.extra = 0
+        self.reallocations = 0
+        self._rebuild = jax.jit(jax.vmap(model.search.rebuild))
 
     def width(self, n_live: int) -> int:
         k = len(self.devices)
@@ -210,6 +219,25 @@ class _Batch:
         self.nbrs = self.place(_stack([nbrs] * len(slots)))
         self.params = self.place(_stack([self.params_all[m] for m in slots]))
 
+    def run(self, chunk: Callable, n_active: list[int], k_steps: int):
+        """One batched chunk; when any active member's table overflows, every table grows (the shapes stay
+        shared) and the chunk is re-run from its start."""
+        act = self.place(jnp.asarray(n_active))
+        while True:
+            out = chunk(self.states, self.nbrs, self.params, act)
+            overflow = (np.asarray(out[2].overflow) & (np.arange(k_steps)[:, None] < np.asarray(n_active)[None]))
+            overflow = overflow.any(axis=0)
+            if not overflow.any():
+                return out
+            width = self.nbrs.idx.shape[-1]
+            self.extra += max(4, width // 4)
+            self.reallocations += 1
+            if self.extra > 50 * width:
+                raise SimulationError("neighbour list keeps overflowing in the batched sweep")
+            template = self.model.search.allocate(self.states.position[int(np.argmax(overflow))],
+                                                  extra_capacity=self.extra)
+            self.nbrs = self._rebuild(self.states.position, self.place(_stack([template] * len(self.slots))))
+
     def shrink(self, live: list[int]) -> None:
         """Drop finished members once at most half the slots are live (each new width is one compile);
         the width stays a multiple of the device count."""
@@ -224,8 +252,23 @@ class _Batch:
                                                for t in (self.states, self.nbrs, self.params))
 
 
+def _steps_per_slot(slots: list[int], live: list[int], done: list[int], n_total: list[int], per: list[int],
+                    k_steps: int) -> list[int]:
+    """Steps each batch slot takes in the next chunk: up to the member's next output boundary, 0 for finished
+    members and for the padding copies of a member (it advances in its first slot only)."""
+    first = {m: slots.index(m) for m in set(slots)}
+    out = []
+    for b, m in enumerate(slots):
+        if m in live and done[m] < n_total[m] and first[m] == b:
+            boundary = min(n_total[m], (done[m] // per[m] + 1) * per[m])
+            out.append(min(k_steps, boundary - done[m]))
+        else:
+            out.append(0)
+    return out
+
+
 def _run_batched(members: list[SweepMember], key: str, dirs: list, progress: Callable | None,
-                 devices: list) -> None:
+                 devices: list, extra_capacity: int) -> int:
     model, state, _ = build_model(members[0].cfg)
     for m in members:
         m.n_particles = model.n_particles
@@ -233,7 +276,7 @@ def _run_batched(members: list[SweepMember], key: str, dirs: list, progress: Cal
     plans = [_plan(m.cfg) for m in members]
     n_total = [p[0] for p in plans]
     per = [p[1] for p in plans]
-    nbrs = model.search.allocate(state.position)
+    nbrs = model.search.allocate(state.position, extra_capacity=extra_capacity)
     batch = _Batch(model, state, nbrs, params, devices)
     n_members = len(members)
     writers = [None] * n_members
@@ -247,41 +290,16 @@ def _run_batched(members: list[SweepMember], key: str, dirs: list, progress: Cal
     batch.start(live)
     chunks: dict[tuple, Callable] = {}
     k_steps = _chunk_length(per, n_total)
-    rebuild = jax.jit(jax.vmap(model.search.rebuild))
-    extra = 0
     t_start = _time.perf_counter()
     total_steps = sum(n_total)
     try:
         while live:
             batch.shrink(live)
-            n_active = []
-            for m in batch.slots:
-                if m in live and done[m] < n_total[m]:
-                    boundary = min(n_total[m], (done[m] // per[m] + 1) * per[m])
-                    n_active.append(min(k_steps, boundary - done[m]))
-                else:
-                    n_active.append(0)
-            # a member twice in the slots (padding) advances only in its first slot
-            first = {m: batch.slots.index(m) for m in set(batch.slots)}
-            n_active = [n if first[m] == b else 0 for b, (m, n) in enumerate(zip(batch.slots, n_active, strict=True))]
+            n_active = _steps_per_slot(batch.slots, live, done, n_total, per, k_steps)
             sig = (len(batch.slots), k_steps)
             if sig not in chunks:
                 chunks[sig] = jax.jit(make_batched_chunk(model, k_steps))
-            act = batch.place(jnp.asarray(n_active))
-            while True:
-                new_states, new_nbrs, diags = chunks[sig](batch.states, batch.nbrs, batch.params, act)
-                overflow = np.asarray(diags.overflow) & (np.arange(k_steps)[:, None] < np.asarray(n_active)[None])
-                overflow = overflow.any(axis=0)
-                if not overflow.any():
-                    break
-                # re-run the chunk from its start with larger tables for every member (shapes stay shared)
-                worst = int(np.argmax(overflow))
-                extra += max(4, batch.nbrs.idx.shape[-1] // 4)
-                if extra > 50 * batch.nbrs.idx.shape[-1]:
-                    raise SimulationError("neighbour list keeps overflowing in the batched sweep")
-                template = model.search.allocate(batch.states.position[worst], extra_capacity=extra)
-                stacked = batch.place(_stack([template] * len(batch.slots)))
-                batch.nbrs = rebuild(batch.states.position, stacked)
+            new_states, new_nbrs, diags = batch.run(chunks[sig], n_active, k_steps)
             elapsed = _time.perf_counter() - t_start
             host = jax.device_get(vars(diags))
             snap_states = None
@@ -337,6 +355,7 @@ def _run_batched(members: list[SweepMember], key: str, dirs: list, progress: Cal
             d = {k: np.concatenate([x[k] for x in diags_all[m]]) for k in diags_all[m][0]}
             members[m].diagnostics = d
             members[m].probes = {name: d["probes"][:, i] for i, name in enumerate(model.probes.names)}
+    return batch.reallocations
 
 
 def _chunk_length(per: list[int], n_total: list[int]) -> int:

@@ -95,6 +95,20 @@ def test_a_failing_member_is_recorded_and_the_others_finish(tmp_path):
     assert len(read_result(bad.path).probes["P"][0]) == 2  # everything up to the failing step is kept
 
 
+def test_batched_neighbour_overflow_is_re_run_not_ignored():
+    # a table 12 slots short of what the first positions need overflows at once; the batch grows every table
+    # and re-runs the chunk, so the answers equal those of a roomy table
+    base = dict(BASE, time={"dt": 5e-4, "end": 0.05, "output_every": 0.025})
+    tight = sweep(base, "pressure.c_s", [1.5, 3.0], extra_capacity=-12)
+    roomy = sweep(base, "pressure.c_s", [1.5, 3.0])
+    assert tight.reallocations >= 1 and roomy.reallocations == 0
+    for a, b in zip(tight.members, roomy.members, strict=True):
+        assert a.status == "completed"
+        assert b.diagnostics["max_speed"][-1] > 0.5  # the column is collapsing: a non-trivial comparison
+        np.testing.assert_allclose(a.diagnostics["max_speed"], b.diagnostics["max_speed"], rtol=1e-9)
+        np.testing.assert_array_equal(a.diagnostics["n_surface"], b.diagnostics["n_surface"])
+
+
 @pytest.mark.parametrize("key,values,match", [
     ("time.dt", [], "at least one value"),
     ("time.dt", [-1e-4], "time.dt"),
