@@ -31,7 +31,7 @@ import numpy as np
 
 from mpsjax.config import Config, ConfigError
 from mpsjax.metrics import load_reference
-from mpsjax.model import Model, Params, build_model
+from mpsjax.model import Model, Params, ParticleState, build_model
 from mpsjax.step import make_chunk
 
 # config key -> Params field of the parameters a calibration may fit (all positive)
@@ -91,19 +91,19 @@ class Objective:
     mode: str
     n_steps: int
     chunk_steps: int
-    _state0: object = None
-    _nbrs0: object = None
-    _params0: Params | None = None
+    state0: ParticleState
+    params0: Params
+    nbrs0: object  # jax-md NeighborList at state0, grown when an evaluation overflows it
     _fns: dict = dataclasses.field(default_factory=dict)
     _extra: int = 0
     evaluations: int = 0
 
     @property
     def dt(self) -> float:
-        return float(self._params0.dt)
+        return float(self.params0.dt)
 
     def params(self, values: Sequence[float]) -> Params:
-        return dataclasses.replace(self._params0, **{CALIBRATABLE[k]: jnp.asarray(v, self.model.dtype)
+        return dataclasses.replace(self.params0, **{CALIBRATABLE[k]: jnp.asarray(v, self.model.dtype)
                                                     for k, v in zip(self.keys, values, strict=True)})
 
     def _rollout(self, params: Params):
@@ -119,7 +119,7 @@ class Objective:
         if self.mode == "reverse":
             body = jax.checkpoint(body)
         n_chunks = math.ceil(self.n_steps / self.chunk_steps)
-        _, (probes, flags) = jax.lax.scan(body, (self._state0, self._nbrs0), None, length=n_chunks)
+        _, (probes, flags) = jax.lax.scan(body, (self.state0, self.nbrs0), None, length=n_chunks)
         overflow, finite, unconverged, escaped = flags
         health = {"overflow": jnp.any(overflow), "finite": jnp.all(finite),
                   "unconverged": jnp.sum(unconverged), "escaped": jnp.sum(escaped)}
@@ -162,8 +162,8 @@ class Objective:
             health = (out if kind == "value" else out[0])[1][0]
             if not bool(health["overflow"]):
                 break
-            self._extra += max(4, self._nbrs0.idx.shape[1] // 4)  # grow the table and redo the evaluation
-            self._nbrs0 = self.model.search.allocate(self._state0.position, extra_capacity=self._extra)
+            self._extra += max(4, self.nbrs0.idx.shape[1] // 4)  # grow the table and redo the evaluation
+            self.nbrs0 = self.model.search.allocate(self.state0.position, extra_capacity=self._extra)
             self._fns.clear()
         self.evaluations += 1
         if not bool(health["finite"]) or int(health["escaped"]) > 0:
@@ -202,11 +202,9 @@ def make_objective(cfg: Config, keys: Sequence[str], data: CpData, probe: str, m
     n_steps = int(math.ceil(t_end / cfg.time.dt)) + 1
     if chunk_steps is None:  # about sqrt(n) steps per chunk: balances stored carries against recomputation
         chunk_steps = max(1, int(round(math.sqrt(n_steps))))
-    obj = Objective(model=model, keys=keys, data=data, probe=probe, mode=mode, n_steps=n_steps,
-                    chunk_steps=chunk_steps)
-    obj._state0, obj._params0 = state, params
-    obj._nbrs0 = model.search.allocate(state.position)
-    return obj
+    return Objective(model=model, keys=keys, data=data, probe=probe, mode=mode, n_steps=n_steps,
+                     chunk_steps=chunk_steps, state0=state, params0=params,
+                     nbrs0=model.search.allocate(state.position))
 
 
 @dataclass
