@@ -89,18 +89,26 @@ def _report(out: Path, sources: list[str], l0: float) -> None:
              "| source | Δt (s) | Δt/l0 (s/m) | NRMSD | oscillation | peak Cp | peak τ | PPE it | status |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
+        if r["status"] != "completed":  # say when it stopped, in tau
+            a = read_result(r["result_path"]).attrs
+            t_stop = _num(r, "steps") * _num(r, "time.dt")
+            r["status"] = f"{r['status']} at τ = {t_stop * np.sqrt(a['g'] / a['reference_height']):.2f}"
         lines.append(f"| {r['source']} | {_num(r, 'time.dt'):.2e} | {_num(r, 'dt_over_l0'):.3f} | "
                      f"{_num(r, 'nrmsd'):.3f} | {_num(r, 'oscillation'):.4f} | {_num(r, 'peak_cp'):.2f} | "
                      f"{_num(r, 'peak_tau'):.2f} | {_num(r, 'ppe_iterations_mean'):.1f} | {r['status']} |")
+    n_dt = len({r["time.dt"] for r in rows})
     lines += ["", "| source | max/min NRMSD over Δt | max/min oscillation | oscillation at smallest / largest Δt |",
               "|---|---|---|---|"]
     for source in sources:
         rs = sorted((r for r in rows if r["source"] == source), key=lambda r: _num(r, "time.dt"))
+        rs = [r for r in rs if np.isfinite(_num(r, "nrmsd"))]  # members that covered the window
         e = np.array([_num(r, "nrmsd") for r in rs])
         o = np.array([_num(r, "oscillation") for r in rs])
-        if len(rs) < 2 or not np.all(np.isfinite(e)):
+        if len(rs) < 2:
             continue
-        lines.append(f"| {source} | {e.max() / e.min():.2f} | {o.max() / o.min():.2f} | {o[0] / o[-1]:.2f} |")
+        span = f" (Δt ≥ {_num(rs[0], 'time.dt'):.1e} s)" if len(rs) < n_dt else ""
+        lines.append(f"| {source}{span} | {e.max() / e.min():.2f} | {o.max() / o.min():.2f} | "
+                     f"{o[0] / o[-1]:.2f} |")
     (out / "source_terms.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
@@ -138,8 +146,11 @@ def _report(out: Path, sources: list[str], l0: float) -> None:
         style = "--" if source.startswith("O-") else "-"
         ax1.plot(x, [_num(r, "nrmsd") for r in rs], style, marker="o", label=source)
         ax2.plot(x, [_num(r, "oscillation") for r in rs], style, marker="o", label=source)
+    ticks = sorted({_num(r, "dt_over_l0") for r in rows})
     for ax, name in ((ax1, "NRMSD over τ ∈ [3, 5]"), (ax2, "oscillation measure (Cp)")):
         ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
         ax.set_xlabel("Δt / l0 (s/m)")
         ax.set_ylabel(name)
         ax.grid(alpha=0.3, which="both")
