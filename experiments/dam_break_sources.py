@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from mpsjax.config import SOURCE_TERMS, load_config
-from mpsjax.metrics import first_impact_time, load_lobovsky_sensor1, nrmsd, oscillation_measure
+from mpsjax.metrics import LOBOVSKY_SENSOR1, first_impact_time, load_lobovsky_sensor1, score_pressure
 from mpsjax.simulate import run
 
 WINDOW = (3.0, 5.0)
@@ -57,20 +57,21 @@ def main() -> None:
         t = res.diagnostics["time"]
         tau = t * np.sqrt(g / h)
         cp = res.probes["P1"] / (rho * g * h)
-        err = nrmsd(tau, cp, tau_e, cp_e, WINDOW)
+        sc = score_pressure(t, res.probes["P1"], rho=rho, g=g, height=h, reference=LOBOVSKY_SENSOR1,
+                            window=WINDOW, cutoff_period=0.1)
         win = (tau >= WINDOW[0]) & (tau <= WINDOW[1])
         rows.append({
             "source": source, "l0": args.l0, "dt": args.dt, "dt_over_l0": args.dt / args.l0,
-            "n_particles": res.model.n_particles, "nrmsd_range": err["range"], "nrmsd_max": err["max"],
-            "first_impact_tau": first_impact_time(tau, cp, 0.5), "first_impact_tau_exp": impact_e,
-            "peak_cp": float(cp.max()), "peak_tau": float(tau[np.argmax(cp)]),
+            "n_particles": res.model.n_particles, "nrmsd_range": sc["nrmsd"], "nrmsd_max": sc["nrmsd_max"],
+            "first_impact_tau": sc["impact_tau"], "first_impact_tau_exp": impact_e,
+            "peak_cp": sc["peak_cp"], "peak_tau": sc["peak_tau"],
             "mean_cp_window": float(cp[win].mean()),
-            "oscillation": oscillation_measure(tau, cp, WINDOW, cutoff_period=0.1),
+            "oscillation": sc["oscillation"],
             "ppe_iterations_mean": float(res.diagnostics["ppe_iterations"].mean()),
             "wall_s": wall, "steps": len(t),
         })
         print(json.dumps(rows[-1]), flush=True)
-        ax.plot(tau, cp, lw=0.8, label=f"{source} (NRMSD {err['range']:.3f})")
+        ax.plot(tau, cp, lw=0.8, label=f"{source} (NRMSD {sc['nrmsd']:.3f})")
     ax.axvspan(*WINDOW, color="0.9", zorder=-1)
     ax.set(xlabel=r"$\tau = t\sqrt{g/H}$", ylabel=r"$C_p = p/(\rho g H)$", xlim=(0, tau.max()),
            title=f"P1, l0 = {args.l0 * 1e3:g} mm, dt = {args.dt:g} s")

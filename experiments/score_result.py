@@ -11,24 +11,23 @@ import json
 import numpy as np
 
 from mpsjax.io import read_result
-from mpsjax.metrics import first_impact_time, load_lobovsky_sensor1, nrmsd, oscillation_measure
+from mpsjax.metrics import LOBOVSKY_SENSOR1, first_impact_time, load_lobovsky_sensor1, score_pressure
 
 
 def score(path: str, probe: str = "P1") -> dict:
     res = read_result(path)
     a = res.attrs
-    h, g, rho = a["reference_height"], a["g"], a["rho"]
     t, p = res.probes[probe]
-    tau, cp = t * np.sqrt(g / h), p / (rho * g * h)
+    s = score_pressure(t, p, rho=a["rho"], g=a["g"], height=a["reference_height"], reference=LOBOVSKY_SENSOR1,
+                       window=(3.0, 5.0), cutoff_period=0.1)
     tau_e, cp_e = load_lobovsky_sensor1()
-    err = nrmsd(tau, cp, tau_e, cp_e, (3.0, 5.0))
     d = res.diagnostics
     return {"result": path, "status": res.status, "n_particles": int(a.get("n_particles", -1)),
             "particle_spacing": a["particle_spacing"], "dt": a["dt"], "source": a.get("source"),
-            "nrmsd_range": err["range"], "nrmsd_max": err["max"],
-            "first_impact_tau": first_impact_time(tau, cp, 0.5),
+            "nrmsd_range": s["nrmsd"], "nrmsd_max": s["nrmsd_max"],
+            "first_impact_tau": s["impact_tau"],
             "first_impact_tau_exp": first_impact_time(tau_e, cp_e, 0.5),
-            "oscillation": oscillation_measure(tau, cp, (3.0, 5.0), cutoff_period=0.1),
+            "oscillation": s["oscillation"],
             "ppe_iterations_mean": float(np.mean(d["ppe_iterations"])),
             "ppe_residual_max": float(np.max(d["ppe_residual"]))}
 
