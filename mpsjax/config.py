@@ -79,6 +79,8 @@ class PressureConfig:
     max_iterations: int = _spec(1000, lo=1, doc="PCG iteration cap per step")
     max_failed_steps: int = _spec(5, lo=1, doc="stop after this many consecutive unconverged PPE solves")
     clamp_negative: bool = _spec(True, doc="set negative pressure to 0")
+    preconditioner: str = _spec("jacobi", choices=("jacobi", "multigrid"),
+                                doc="PCG preconditioner: diagonal, or the cell-aggregation multigrid V-cycle")
     gradient: str = _spec("corrected", choices=("minimum", "corrected", "plain"),
                           doc="pressure gradient: p_j - min(p) (Koshizuka et al. 1998), the same with a "
                               "corrective matrix (first-order exact, Khayyer & Gotoh 2011), or p_j - p_i")
@@ -103,6 +105,14 @@ class CollisionConfig:
 class NeighborConfig:
     skin: float = _spec(0.6, lo=0.0, hi=3.0, doc="extra search radius in l0 (list reused until moves > skin/2)")
     capacity_multiplier: float = _spec(1.3, lo=1.0, hi=4.0, doc="slots per row relative to the densest row")
+
+
+@dataclass(frozen=True)
+class MultigridConfig:
+    cell: float = _spec(4.0, lo=1.0, hi=16.0, doc="side of the first-level aggregation cells, in l0")
+    sweeps: int = _spec(1, lo=1, hi=8, doc="damped-Jacobi sweeps before and after each coarse correction")
+    omega: float = _spec(0.7, lo=0.0, hi=1.0, lo_open=True, doc="damped-Jacobi weight")
+    coarsest: int = _spec(400, lo=1, hi=4000, doc="cells at most on the coarsest level (solved by Cholesky)")
 
 
 @dataclass(frozen=True)
@@ -150,6 +160,7 @@ class Config:
     free_surface: FreeSurfaceConfig = _spec(default_factory=FreeSurfaceConfig)
     collision: CollisionConfig = _spec(default_factory=CollisionConfig)
     neighbors: NeighborConfig = _spec(default_factory=NeighborConfig)
+    multigrid: MultigridConfig = _spec(default_factory=MultigridConfig)
     probes: ProbesConfig = _spec(default_factory=ProbesConfig)
 
 

@@ -13,6 +13,7 @@ import numpy as np
 from mpsjax.config import Config
 from mpsjax.geometry import FLUID, build_tank
 from mpsjax.kernel import LatticeConstants, lattice_constants
+from mpsjax.multigrid import MultigridLayout, make_layout
 from mpsjax.neighbors import NeighborSearch
 from mpsjax.probes import Probes, build_probes
 from mpsjax.sources import SourceTerm, make_source
@@ -63,6 +64,7 @@ class Model:
     probes: Probes
     lower: np.ndarray  # bounding box of the wall particles: a fluid particle outside has escaped
     upper: np.ndarray
+    multigrid: MultigridLayout | None = None  # grid hierarchy of the multigrid preconditioner
 
     @property
     def n_particles(self) -> int:
@@ -100,9 +102,14 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
     upper[1] = max(upper[1], cfg.tank.height) + 0.5 * cfg.tank.height  # room above the walls for splashes
     search = NeighborSearch.create(lower, upper, cutoff=c_lap.re, skin=cfg.neighbors.skin * l0,
                                    capacity_multiplier=cfg.neighbors.capacity_multiplier)
+    mg = None
+    if cfg.pressure.preconditioner == "multigrid":
+        m = cfg.multigrid
+        mg = make_layout(search.origin, search.box, l0, c_lap.re, cell=m.cell, coarsest=m.coarsest,
+                         omega=m.omega, sweeps=m.sweeps)
     model = Model(cfg=cfg, l0=l0, dim=dim, dtype=dtype, kind=kind, c_pnd=c_pnd, c_grad=c_grad, c_lap=c_lap,
                   source=make_source(cfg.pressure.source, cfg.pressure.pnd), is_surface=is_surface, search=search,
-                  probes=build_probes(cfg, position, kind), lower=lower, upper=upper)
+                  probes=build_probes(cfg, position, kind), lower=lower, upper=upper, multigrid=mg)
     n = len(kind)
     state = ParticleState(position=jnp.asarray(position, dtype), velocity=jnp.zeros((n, dim), dtype),
                           pressure=jnp.zeros(n, dtype), time=jnp.asarray(0.0, dtype), step=jnp.asarray(0))

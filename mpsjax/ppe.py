@@ -9,6 +9,7 @@ in `jax.lax.custom_linear_solve`, so derivatives through the solve are implicit 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import jax
@@ -53,12 +54,12 @@ class SolveInfo:
     converged: jnp.ndarray  # bool
 
 
-def _pcg(matvec, b, x0, inv_diag, tol, maxiter):
-    """Jacobi-preconditioned CG; stops on ||r|| <= tol ||b|| (recursive residual) or maxiter."""
+def _pcg(matvec, b, x0, precondition, tol, maxiter):
+    """Preconditioned CG; stops on ||r|| <= tol ||b|| (recursive residual) or maxiter."""
     bnorm2 = jnp.vdot(b, b)
     thresh = tol**2 * bnorm2
     r = b - matvec(x0)
-    z = inv_diag * r
+    z = precondition(r)
     rz = jnp.vdot(r, z)
 
     def cond(c):
@@ -71,7 +72,7 @@ def _pcg(matvec, b, x0, inv_diag, tol, maxiter):
         alpha = rz / jnp.vdot(p, q)
         x = x + alpha * p
         r = r - alpha * q
-        z = inv_diag * r
+        z = precondition(r)
         rz_new = jnp.vdot(r, z)
         p = z + (rz_new / rz) * p
         return x, r, z, p, rz_new, k + 1
@@ -80,17 +81,28 @@ def _pcg(matvec, b, x0, inv_diag, tol, maxiter):
     return x, k
 
 
-def solve(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: float, maxiter: int):
-    """Solve K P = f by PCG from the warm start x0; returns P and SolveInfo (iterations, true residual)."""
+def jacobi(system: PoissonSystem) -> Callable:
+    """Diagonal (Jacobi) preconditioner z = r / diag(K)."""
+    inv_diag = 1.0 / system.diag
+    return lambda r: inv_diag * r
+
+
+def solve(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: float, maxiter: int,
+          precondition: Callable | None = None):
+    """Solve K P = f by PCG from the warm start x0; returns P and SolveInfo (iterations, true residual).
+
+    `precondition` (r -> z, symmetric positive definite, built from a constant copy of K) defaults to Jacobi.
+    """
     f = jnp.where(system.unknown, f, 0.0)
     x0 = jax.lax.stop_gradient(jnp.where(system.unknown, x0, 0.0))
-    inv_diag = jax.lax.stop_gradient(1.0 / system.diag)
+    if precondition is None:
+        precondition = jacobi(jax.lax.stop_gradient(system))
 
     def _solve(mv, b):
-        return _pcg(mv, b, x0, inv_diag, tol, maxiter)
+        return _pcg(mv, b, x0, precondition, tol, maxiter)
 
     def _tsolve(mv, b):  # K is symmetric; a cold start keeps the transposed solve independent of x0
-        return _pcg(mv, b, jnp.zeros_like(b), inv_diag, tol, maxiter)
+        return _pcg(mv, b, jnp.zeros_like(b), precondition, tol, maxiter)
 
     p, iters = jax.lax.custom_linear_solve(system.matvec, f, _solve, _tsolve, symmetric=True, has_aux=True)
     fnorm = jnp.sqrt(jnp.vdot(f, f))

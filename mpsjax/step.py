@@ -11,11 +11,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from mpsjax import ppe
+from mpsjax import multigrid, ppe
 from mpsjax.collision import collide
 from mpsjax.geometry import DUMMY, FLUID
 from mpsjax.kernel import weight
@@ -53,13 +54,32 @@ class Prediction:
     n_t: jnp.ndarray | None
 
 
-def make_stages(model: Model) -> tuple[Callable, Callable]:
-    """The two halves of a step around the neighbour update, every choice resolved here, outside jit.
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class PressureProblem:
+    """The assembled PPE of one step and what the corrector needs from the geometry at r*."""
 
-    predict(state, nbrs, params) -> Prediction (explicit part at r^t);
-    project(state, prediction, nbrs, params) -> (state, diagnostics) with `nbrs` already updated at r*.
-    Splitting lets a batched step do one neighbour decision for the whole batch (see `make_batched_step`).
-    """
+    system: object
+    rhs: jnp.ndarray
+    pairs: object
+    u_star: jnp.ndarray
+    r_star: jnp.ndarray
+    surface: jnp.ndarray
+    unknown: jnp.ndarray
+    carrier_j: jnp.ndarray
+
+
+class Stages(NamedTuple):
+    """A step's parts, each a pure function; `benchmarks/run.py` times them one by one."""
+
+    predict: Callable  # (state, nbrs, params) -> Prediction
+    prepare: Callable  # (state, prediction, nbrs at r*, params) -> PressureProblem
+    solve: Callable  # (state, problem) -> (pressure, SolveInfo)
+    correct: Callable  # (state, problem, pressure, info, nbrs, params) -> (state, diagnostics)
+
+
+def make_substages(model: Model) -> Stages:
+    """The parts of one step with every choice (source term, gradient, preconditioner) resolved outside jit."""
     cfg = model.cfg
     dtype = model.dtype
     kind = jnp.asarray(model.kind)
@@ -76,6 +96,7 @@ def make_stages(model: Model) -> tuple[Callable, Callable]:
     lower = jnp.asarray(model.lower, dtype)
     upper = jnp.asarray(model.upper, dtype)
     probes = model.probes
+    layout = model.multigrid
 
     def gravity_vector(params):
         return jnp.concatenate([jnp.zeros(model.dim - 1, dtype), -params.gravity[None]])
@@ -89,18 +110,17 @@ def make_stages(model: Model) -> tuple[Callable, Callable]:
         r_star = jnp.where(fluid[:, None], state.position + dt * u_star, state.position)
         return Prediction(u_star=u_star, r_star=r_star, n_t=n_t)
 
-    def project(state: ParticleState, pred: Prediction, nbrs, params: Params):
+    def prepare(state: ParticleState, pred: Prediction, nbrs, params: Params) -> PressureProblem:
+        """Geometry at r*, collision, n*, free surface, source term and the assembled PPE."""
         dt, rho = params.dt, params.density
         gvec = gravity_vector(params)
-        u_star, r_star = pred.u_star, pred.r_star
-        # 2. geometry at r*
-        ps = pair_geometry(r_star, nbrs.idx)
+        u_star = pred.u_star
+        ps = pair_geometry(pred.r_star, nbrs.idx)
         if col.enabled:
             u_star = collide(u_star, ps, fluid, col.distance * l0, col.restitution)
         n_star = number_density(weight(ps.r, re_n))
         surface = model.is_surface(n_star, neighbour_count(ps, re_l)) & carrier
         unknown = carrier & ~surface
-        # 3. PPE
         n_src = n_star if source.pnd == "n*" else pred.n_t
         div = divergence(u_star, ps, weight(ps.r, re_g), n0_g) if source.uses_divergence else None
         s = source(params, l0, n_src, n0_n, div)
@@ -112,12 +132,27 @@ def make_stages(model: Model) -> tuple[Callable, Callable]:
             f = f + lap_coef * rho * jnp.sum(jnp.where(dummy_j, w_l * (ps.xij @ gvec), 0.0), axis=1)
         shift = rho * params.compressibility / dt**2
         system = ppe.assemble(ps.idx, jnp.where(carrier_j, w_l, 0.0), lap_coef, unknown, carrier_j, shift)
-        p, info = ppe.solve(system, f, state.pressure, pc.tolerance, pc.max_iterations)
-        p = jnp.where(unknown, p, 0.0)
+        return PressureProblem(system=system, rhs=f, pairs=ps, u_star=u_star, r_star=pred.r_star,
+                               surface=surface, unknown=unknown, carrier_j=carrier_j)
+
+    def solve(state: ParticleState, prob: PressureProblem):
+        """PCG from the previous pressure; negative pressure clamped to 0."""
+        precondition = None
+        if layout is not None:  # built from a constant copy of K: the preconditioner carries no derivative
+            k = jax.lax.stop_gradient(prob.system)
+            hier = multigrid.build(layout, jax.lax.stop_gradient(prob.r_star), k.idx, k.offdiag, k.diag, k.unknown)
+            precondition = multigrid.make_preconditioner(layout, hier, k.matvec, k.diag, k.unknown)
+        p, info = ppe.solve(prob.system, prob.rhs, state.pressure, pc.tolerance, pc.max_iterations, precondition)
+        p = jnp.where(prob.unknown, p, 0.0)
         if pc.clamp_negative:
             p = jnp.maximum(p, 0.0)
-        # 4. corrector with the minimum-pressure gradient (dummies excluded)
-        w_g = jnp.where(carrier_j, weight(ps.r, re_g), 0.0)
+        return p, info
+
+    def correct(state: ParticleState, prob: PressureProblem, p, info, nbrs, params: Params):
+        """Corrector with the minimum-pressure gradient (dummies excluded), failure flags and diagnostics."""
+        dt, rho = params.dt, params.density
+        ps = prob.pairs
+        w_g = jnp.where(prob.carrier_j, weight(ps.r, re_g), 0.0)
         if pc.gradient == "plain":
             p_ref = p
         else:
@@ -126,8 +161,8 @@ def make_stages(model: Model) -> tuple[Callable, Callable]:
         if pc.gradient == "corrected":
             grad_p = jnp.einsum("iab,ib->ia", corrective_matrix(ps, w_g, n0_g), grad_p)
         du = jnp.where(fluid[:, None], -(dt / rho) * grad_p, 0.0)
-        position = r_star + dt * du
-        velocity = u_star + du
+        position = prob.r_star + dt * du
+        velocity = prob.u_star + du
         new = ParticleState(position=position, velocity=velocity, pressure=p, time=state.time + dt,
                             step=state.step + 1)
         outside = jnp.any((position < lower) | (position > upper), axis=1) & fluid
@@ -135,7 +170,7 @@ def make_stages(model: Model) -> tuple[Callable, Callable]:
         worst = jnp.argmax(bad)
         diag = StepDiagnostics(
             time=new.time, ppe_iterations=info.iterations, ppe_residual=info.residual,
-            ppe_converged=info.converged, n_surface=jnp.sum(surface & fluid),
+            ppe_converged=info.converged, n_surface=jnp.sum(prob.surface & fluid),
             max_speed=jnp.sqrt(jnp.max(jnp.sum(jnp.where(fluid[:, None], velocity**2, 0.0), axis=1))),
             escaped=jnp.sum(outside), finite=jnp.all(jnp.isfinite(position)) & jnp.all(jnp.isfinite(p)),
             overflow=nbrs.did_buffer_overflow != 0, worst=worst, worst_position=position[worst],
@@ -143,7 +178,24 @@ def make_stages(model: Model) -> tuple[Callable, Callable]:
         )
         return new, diag
 
-    return predict, project
+    return Stages(predict=predict, prepare=prepare, solve=solve, correct=correct)
+
+
+def make_stages(model: Model) -> tuple[Callable, Callable]:
+    """The two halves of a step around the neighbour update, every choice resolved here, outside jit.
+
+    predict(state, nbrs, params) -> Prediction (explicit part at r^t);
+    project(state, prediction, nbrs, params) -> (state, diagnostics) with `nbrs` already updated at r*.
+    Splitting lets a batched step do one neighbour decision for the whole batch (see `make_batched_step`).
+    """
+    st = make_substages(model)
+
+    def project(state: ParticleState, pred: Prediction, nbrs, params: Params):
+        prob = st.prepare(state, pred, nbrs, params)
+        p, info = st.solve(state, prob)
+        return st.correct(state, prob, p, info, nbrs, params)
+
+    return st.predict, project
 
 
 def make_step(model: Model) -> Callable:

@@ -1,0 +1,141 @@
+"""Multigrid preconditioner: Galerkin coarse operators, a symmetric positive definite cycle, fewer CG iterations."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mpsjax  # noqa: F401
+from mpsjax import multigrid, ppe
+from mpsjax.config import load_config
+from mpsjax.geometry import DUMMY
+from mpsjax.kernel import weight
+from mpsjax.model import build_model
+from mpsjax.neighbors import gather, pair_geometry
+from mpsjax.operators import number_density
+
+TANK = {"case": "t", "particle_spacing": 0.01, "reference_height": 0.2, "tank": {"length": 0.4, "height": 0.3},
+        "fluid": {"blocks": [[0, 0, 0.4, 0.2]]}, "probes": {"pressure": []}}
+
+
+def _system(cfg_dict, perturb=0.0):
+    cfg = load_config(cfg_dict)
+    model, state, _ = build_model(cfg)
+    pos = state.position
+    if perturb:
+        fluid = jnp.asarray(model.kind == 0)[:, None]
+        noise = jax.random.uniform(jax.random.PRNGKey(0), pos.shape, minval=-perturb, maxval=perturb)
+        pos = pos + jnp.where(fluid, noise * model.l0, 0.0)
+    nbrs = model.search.allocate(pos)
+    pairs = pair_geometry(pos, nbrs.idx)
+    carrier = jnp.asarray(model.kind != DUMMY)
+    n = number_density(weight(pairs.r, model.c_pnd.re))
+    unknown = carrier & (n >= 0.97 * model.c_pnd.n0)
+    carrier_j = gather(carrier, pairs.idx, fill=False)
+    w = jnp.where(carrier_j, weight(pairs.r, model.c_lap.re), 0.0)
+    coef = 4 / (model.c_lap.lambda0 * model.c_lap.n0)
+    system = ppe.assemble(pairs.idx, w, coef, unknown, carrier_j, 1e-4 * coef)  # ~ rho alpha / dt^2
+    return model, pos, system
+
+
+def _dense(fn, n):
+    return np.stack([np.asarray(fn(jnp.eye(n)[i])) for i in range(n)], axis=1)
+
+
+@pytest.mark.parametrize("cell", [2.0, 4.0])
+def test_cycle_is_symmetric_positive_definite(cell):
+    model, pos, k = _system(dict(TANK, particle_spacing=0.02), perturb=0.2)
+    lay = multigrid.make_layout(model.search.origin, model.search.box, model.l0, model.c_lap.re, cell=cell,
+                                coarsest=8)
+    assert len(lay.levels) >= 2  # the test exercises grid-to-grid coarsening too
+    hier = multigrid.build(lay, pos, k.idx, k.offdiag, k.diag, k.unknown)
+    cycle = jax.jit(multigrid.make_preconditioner(lay, hier, k.matvec, k.diag, k.unknown))
+    m = _dense(cycle, k.diag.shape[0])
+    assert np.allclose(m, m.T, atol=1e-10 * np.abs(m).max())
+    assert np.linalg.eigvalsh(0.5 * (m + m.T)).min() > 0
+
+
+def test_first_level_is_the_galerkin_product():
+    model, pos, k = _system(dict(TANK, particle_spacing=0.02), perturb=0.2)
+    lay = multigrid.make_layout(model.search.origin, model.search.box, model.l0, model.c_lap.re, cell=3.0,
+                                coarsest=10**6)
+    hier = multigrid.build(lay, pos, k.idx, k.offdiag, k.diag, k.unknown)
+    n = k.diag.shape[0]
+    kd = _dense(k.matvec, n)
+    unk = np.asarray(k.unknown)
+    cell = np.asarray(hier.cell)
+    lv = lay.levels[0]
+    p = np.zeros((n, lv.size))
+    p[np.arange(n)[unk], cell[unk]] = 1.0
+    galerkin = p.T @ kd @ p
+    a = np.asarray(hier.stencils[0]).reshape(lv.size, -1)
+    rebuilt = np.zeros_like(galerkin)
+    for c in range(lv.size):
+        ci = np.array(np.unravel_index(c, lv.shape))
+        for s, o in enumerate(lv.offsets):
+            j = ci + o
+            if np.all(j >= 0) and np.all(j < lv.shape):
+                rebuilt[c, np.ravel_multi_index(tuple(j), lv.shape)] += a[c, s]
+    assert np.allclose(rebuilt, galerkin, atol=1e-9 * np.abs(galerkin).max())
+
+
+def test_coarsening_is_the_galerkin_product_of_aggregation():
+    fine = multigrid.GridLevel((5, 4), 2)
+    coarse = multigrid.GridLevel((3, 2), 1)
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=fine.shape + (len(fine.offsets),))
+    dense = np.zeros((fine.size, fine.size))
+    for c in range(fine.size):
+        ci = np.array(np.unravel_index(c, fine.shape))
+        for s, o in enumerate(fine.offsets):
+            j = ci + o
+            if np.all(j >= 0) and np.all(j < fine.shape):
+                dense[c, np.ravel_multi_index(tuple(j), fine.shape)] += a[tuple(ci) + (s,)]
+            else:
+                a[tuple(ci) + (s,)] = 0.0  # coefficients pointing outside the grid do not exist
+    p = np.zeros((fine.size, coarse.size))
+    for c in range(fine.size):
+        ci = np.array(np.unravel_index(c, fine.shape))
+        p[c, np.ravel_multi_index(tuple(ci // 2), coarse.shape)] = 1.0
+    want = p.T @ dense @ p
+    got_st = np.asarray(multigrid._coarsen(jnp.asarray(a), fine, coarse)).reshape(coarse.size, -1)
+    got = np.zeros_like(want)
+    for c in range(coarse.size):
+        ci = np.array(np.unravel_index(c, coarse.shape))
+        for s, o in enumerate(coarse.offsets):
+            j = ci + o
+            if np.all(j >= 0) and np.all(j < coarse.shape):
+                got[c, np.ravel_multi_index(tuple(j), coarse.shape)] += got_st[c, s]
+            else:
+                assert abs(got_st[c, s]) < 1e-12
+    assert np.allclose(got, want)
+
+
+def test_multigrid_pcg_matches_jacobi_in_far_fewer_iterations():
+    deep = dict(TANK, tank={"length": 0.8, "height": 0.5}, fluid={"blocks": [[0, 0, 0.8, 0.4]]})
+    model, pos, k = _system(deep, perturb=0.02)
+    lay = multigrid.make_layout(model.search.origin, model.search.box, model.l0, model.c_lap.re)
+    hier = multigrid.build(lay, pos, k.idx, k.offdiag, k.diag, k.unknown)
+    pre = multigrid.make_preconditioner(lay, hier, k.matvec, k.diag, k.unknown)
+    f = jnp.where(k.unknown, 1.0 + jax.random.uniform(jax.random.PRNGKey(1), pos[:, 0].shape), 0.0)
+    p_j, info_j = ppe.solve(k, f, jnp.zeros_like(f), 1e-10, 5000)
+    p_m, info_m = ppe.solve(k, f, jnp.zeros_like(f), 1e-10, 5000, pre)
+    assert bool(info_j.converged) and bool(info_m.converged)
+    assert float(jnp.max(jnp.abs(p_m - p_j))) < 1e-7 * float(jnp.max(jnp.abs(p_j)))
+    assert int(info_m.iterations) * 3 <= int(info_j.iterations)
+
+
+def test_dam_break_with_multigrid_equals_jacobi_run():
+    from mpsjax.simulate import run
+
+    case = {"case": "mini", "particle_spacing": 0.01, "reference_height": 0.24,
+            "tank": {"length": 0.4, "height": 0.4}, "fluid": {"blocks": [[0, 0, 0.12, 0.24]]},
+            "time": {"dt": 5e-4, "end": 0.1, "output_every": 0.05},
+            "pressure": {"tolerance": 1e-10},
+            "probes": {"pressure": [{"name": "P1", "position": [0.0, 0.005]}]}}
+    base = run(load_config(case))
+    mg = run(load_config(case, ["pressure.preconditioner=multigrid"]))
+    pj, pm = base.probes["P1"], mg.probes["P1"]
+    assert np.max(np.abs(pj)) > 1000  # the column base under about 0.2 m of water
+    assert np.max(np.abs(pm - pj)) < 1e-5 * np.max(np.abs(pj))
+    assert np.mean(mg.diagnostics["ppe_iterations"]) * 2 < np.mean(base.diagnostics["ppe_iterations"])
