@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from mpsjax.neighbors import Pairs, gather
+from mpsjax.neighbors import Pairs, component_sum, gather, gather_components
 
 
 def collide(velocity: jnp.ndarray, pairs: Pairs, movable: jnp.ndarray, distance: float,
@@ -14,10 +14,10 @@ def collide(velocity: jnp.ndarray, pairs: Pairs, movable: jnp.ndarray, distance:
     du_i = -(1 + e) mu_ij v_n e_ij with v_n = (u_i - u_j).e_ij > 0, mu_ij = 1/2 for a fluid partner (equal mass,
     momentum conserved pairwise) and 1 for a fixed wall/dummy partner. All pairs use pre-collision velocities.
     """
-    e = pairs.xij / jnp.where(pairs.valid, pairs.r, 1.0)[..., None]
-    u_j = gather(velocity, pairs.idx)
-    vn = jnp.sum((velocity[:, None, :] - u_j) * e, axis=-1)
+    e = pairs.xij / jnp.where(pairs.valid, pairs.r, 1.0)[None]
+    u_j = gather_components(velocity, pairs.idx)
+    vn = component_sum((velocity.T[:, :, None] - u_j) * e)
     hit = pairs.valid & (pairs.r < distance) & (vn > 0)
     mu = jnp.where(gather(movable, pairs.idx, fill=False), 0.5, 1.0)
-    du = -jnp.sum(jnp.where(hit, (1 + restitution) * mu * vn, 0.0)[..., None] * e, axis=1)
+    du = -jnp.sum(jnp.where(hit, (1 + restitution) * mu * vn, 0.0)[None] * e, axis=2).T
     return jnp.where(movable[:, None], velocity + du, velocity)

@@ -16,11 +16,13 @@ class Pairs:
     """Geometry of the neighbour table at one set of positions: for row i and slot k, neighbour j = idx[i, k].
 
     Padded slots (idx == N) have valid == False and r larger than any radius, so every kernel gives 0 there.
+    Pair vectors are stored component-major, (d, N, K): XLA's CPU code for (N, K, d) arrays with a tiny minor
+    axis is several times slower (measured 2.8 ms against 0.4 ms for the distances of 8 904 x 57 pairs).
     """
 
     idx: jnp.ndarray  # (N, K) int, padded with N
     valid: jnp.ndarray  # (N, K) bool
-    xij: jnp.ndarray  # (N, K, d) r_j - r_i
+    xij: jnp.ndarray  # (d, N, K) r_j - r_i, component-major
     r: jnp.ndarray  # (N, K) |r_j - r_i|
 
 
@@ -28,17 +30,30 @@ def pair_geometry(position: jnp.ndarray, idx: jnp.ndarray) -> Pairs:
     """Pair vectors and distances for a dense neighbour table (gather only, no scatter)."""
     n = position.shape[0]
     valid = idx < n
-    padded = jnp.concatenate([position, jnp.zeros((1, position.shape[1]), position.dtype)], axis=0)
-    xij = padded[idx] - position[:, None, :]
-    r = jnp.sqrt(jnp.sum(xij * xij, axis=-1))
+    xij = gather_components(position, idx) - position.T[:, :, None]
+    r = jnp.sqrt(component_sum(xij * xij))
     r = jnp.where(valid, r, jnp.inf)
     return Pairs(idx=idx, valid=valid, xij=xij, r=r)
 
 
 def gather(values: jnp.ndarray, idx: jnp.ndarray, fill: float = 0.0) -> jnp.ndarray:
-    """values[j] for every pair slot; the padding row N reads `fill`."""
+    """values[j] for every pair slot; the padding row N reads `fill`. For (N,) values (see gather_components)."""
     pad = jnp.full((1,) + values.shape[1:], fill, values.dtype)
     return jnp.concatenate([values, pad], axis=0)[idx]
+
+
+def component_sum(a: jnp.ndarray) -> jnp.ndarray:
+    """Sum over the leading (component) axis as explicit adds: XLA's CPU reduce over a major axis of size d is
+    several times slower than the adds (7 ms against 1 ms for the pair distances at 8 904 particles)."""
+    out = a[0]
+    for k in range(1, a.shape[0]):
+        out = out + a[k]
+    return out
+
+
+def gather_components(values: jnp.ndarray, idx: jnp.ndarray) -> jnp.ndarray:
+    """(N, d) values -> (d, N, K) values[j, a] for every pair slot, one scalar gather per component (pad 0)."""
+    return jnp.stack([gather(values[:, a], idx) for a in range(values.shape[1])])
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from mpsjax.neighbors import Pairs, gather
+from mpsjax.neighbors import Pairs, component_sum, gather, gather_components
 
 
 def number_density(weights: jnp.ndarray) -> jnp.ndarray:
@@ -22,26 +22,28 @@ def gradient(phi: jnp.ndarray, pairs: Pairs, weights: jnp.ndarray, n0: float, ph
     `phi_ref` defaults to phi_i (the plain gradient); pass the local minimum pressure for the repulsive
     pressure gradient of Koshizuka, Nobe & Oka (1998).
     """
-    dim = pairs.xij.shape[-1]
+    dim = pairs.xij.shape[0]
     ref = phi if phi_ref is None else phi_ref
     diff = gather(phi, pairs.idx) - ref[:, None]
     coef = jnp.where(weights > 0, diff * weights / jnp.where(weights > 0, pairs.r**2, 1.0), 0.0)
-    return (dim / n0) * jnp.einsum("ik,ikd->id", coef, pairs.xij)
+    return (dim / n0) * jnp.sum(coef[None] * pairs.xij, axis=2).T
 
 
 def laplacian(phi: jnp.ndarray, pairs: Pairs, weights: jnp.ndarray, n0: float, lambda0: float) -> jnp.ndarray:
     """<lap phi>_i = 2d/(lambda0 n0) sum_j (phi_j - phi_i) w_ij, for scalar (N,) or vector (N, d) fields."""
-    dim = pairs.xij.shape[-1]
-    diff = gather(phi, pairs.idx) - phi[:, None]
-    w = weights if phi.ndim == 1 else weights[..., None]
-    return (2 * dim / (lambda0 * n0)) * jnp.sum(diff * w, axis=1)
+    dim = pairs.xij.shape[0]
+    c = 2 * dim / (lambda0 * n0)
+    if phi.ndim == 1:
+        return c * jnp.sum((gather(phi, pairs.idx) - phi[:, None]) * weights, axis=1)
+    diff = gather_components(phi, pairs.idx) - phi.T[:, :, None]
+    return c * jnp.sum(diff * weights[None], axis=2).T
 
 
 def divergence(u: jnp.ndarray, pairs: Pairs, weights: jnp.ndarray, n0: float) -> jnp.ndarray:
     """<div u>_i = d/n0 sum_j (u_j - u_i) . x_ij w_ij / r_ij^2."""
-    dim = pairs.xij.shape[-1]
-    du = gather(u, pairs.idx) - u[:, None, :]
-    proj = jnp.sum(du * pairs.xij, axis=-1)
+    dim = pairs.xij.shape[0]
+    du = gather_components(u, pairs.idx) - u.T[:, :, None]
+    proj = component_sum(du * pairs.xij)
     coef = jnp.where(weights > 0, proj * weights / jnp.where(weights > 0, pairs.r**2, 1.0), 0.0)
     return (dim / n0) * jnp.sum(coef, axis=1)
 
@@ -56,10 +58,18 @@ def corrective_matrix(pairs: Pairs, weights: jnp.ndarray, n0: float) -> jnp.ndar
 
     Rows whose C_i is near singular (fewer than d independent neighbour directions) get the identity.
     """
-    dim = pairs.xij.shape[-1]
-    e = pairs.xij / jnp.where(pairs.valid, pairs.r, 1.0)[..., None]
-    c = (dim / n0) * jnp.einsum("ik,ika,ikb->iab", weights, e, e)
-    det = jnp.linalg.det(c)
-    ok = det > 1e-3 * 1.0
+    dim = pairs.xij.shape[0]
+    e = pairs.xij / jnp.where(pairs.valid, pairs.r, 1.0)[None]
+    we = weights[None] * e
+    c = (dim / n0) * jnp.stack([jnp.stack([jnp.sum(we[a] * e[b], axis=1) for b in range(dim)], -1)
+                                for a in range(dim)], -2)  # (N, d, d)
     eye = jnp.broadcast_to(jnp.eye(dim, dtype=c.dtype), c.shape)
+    if dim == 2:  # closed form: batched LAPACK calls on 2x2 blocks cost more than the whole operator
+        det = c[:, 0, 0] * c[:, 1, 1] - c[:, 0, 1] * c[:, 1, 0]
+        ok = det > 1e-3
+        safe = jnp.where(ok, det, 1.0)
+        inv = jnp.stack([jnp.stack([c[:, 1, 1], -c[:, 0, 1]], -1), jnp.stack([-c[:, 1, 0], c[:, 0, 0]], -1)], -2)
+        return jnp.where(ok[:, None, None], inv / safe[:, None, None], eye)
+    det = jnp.linalg.det(c)
+    ok = det > 1e-3
     return jnp.where(ok[:, None, None], jnp.linalg.inv(jnp.where(ok[:, None, None], c, eye)), eye)

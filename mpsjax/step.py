@@ -129,7 +129,8 @@ def make_substages(model: Model) -> Stages:
         f = -s
         if hydrostatic_dummies:  # dummy neighbour pressure extrapolated hydrostatically: known term to the rhs
             dummy_j = ps.valid & ~carrier_j
-            f = f + lap_coef * rho * jnp.sum(jnp.where(dummy_j, w_l * (ps.xij @ gvec), 0.0), axis=1)
+            g_dot_x = sum(gvec[a] * ps.xij[a] for a in range(model.dim))
+            f = f + lap_coef * rho * jnp.sum(jnp.where(dummy_j, w_l * g_dot_x, 0.0), axis=1)
         shift = rho * params.compressibility / dt**2
         system = ppe.assemble(ps.idx, jnp.where(carrier_j, w_l, 0.0), lap_coef, unknown, carrier_j, shift)
         return PressureProblem(system=system, rhs=f, pairs=ps, u_star=u_star, r_star=pred.r_star,
