@@ -79,7 +79,7 @@ class PressureConfig:
     max_iterations: int = _spec(1000, lo=1, doc="PCG iteration cap per step")
     max_failed_steps: int = _spec(5, lo=1, doc="stop after this many consecutive unconverged PPE solves")
     clamp_negative: bool = _spec(True, doc="set negative pressure to 0")
-    preconditioner: str = _spec("jacobi", choices=("jacobi", "multigrid"),
+    preconditioner: str = _spec("multigrid", choices=("jacobi", "multigrid"),
                                 doc="PCG preconditioner: diagonal, or the cell-aggregation multigrid V-cycle")
     gradient: str = _spec("corrected", choices=("minimum", "corrected", "plain"),
                           doc="pressure gradient: p_j - min(p) (Koshizuka et al. 1998), the same with a "
@@ -105,14 +105,16 @@ class CollisionConfig:
 class NeighborConfig:
     skin: float = _spec(0.6, lo=0.0, hi=3.0, doc="extra search radius in l0 (list reused until moves > skin/2)")
     capacity_multiplier: float = _spec(1.3, lo=1.0, hi=4.0, doc="slots per row relative to the densest row")
+    backend: str = _spec("cells", choices=("cells", "jax-md"),
+                         doc="table builder: mpsjax's sorted cell list, or jax-md's partition.neighbor_list")
 
 
 @dataclass(frozen=True)
 class MultigridConfig:
     cell: float = _spec(4.0, lo=1.0, hi=16.0, doc="side of the first-level aggregation cells, in l0")
     sweeps: int = _spec(1, lo=1, hi=8, doc="damped-Jacobi sweeps before and after each coarse correction")
-    omega: float = _spec(0.7, lo=0.0, hi=1.0, lo_open=True, doc="damped-Jacobi weight")
-    coarsest: int = _spec(400, lo=1, hi=4000, doc="cells at most on the coarsest level (solved by Cholesky)")
+    omega: float = _spec(0.8, lo=0.0, hi=1.0, lo_open=True, doc="damped-Jacobi weight")
+    coarsest: int = _spec(10, lo=1, hi=2000, doc="cells at most on the coarsest level (solved exactly)")
 
 
 @dataclass(frozen=True)

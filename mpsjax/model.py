@@ -101,7 +101,7 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
     lower, upper = position.min(axis=0) - 0.5 * l0, position.max(axis=0) + 0.5 * l0
     upper[1] = max(upper[1], cfg.tank.height) + 0.5 * cfg.tank.height  # room above the walls for splashes
     search = NeighborSearch.create(lower, upper, cutoff=c_lap.re, skin=cfg.neighbors.skin * l0,
-                                   capacity_multiplier=cfg.neighbors.capacity_multiplier)
+                                   capacity_multiplier=cfg.neighbors.capacity_multiplier, backend=cfg.neighbors.backend)
     mg = None
     if cfg.pressure.preconditioner == "multigrid":
         m = cfg.multigrid

@@ -2,12 +2,12 @@
 
 Level 1 aggregates the unknown particles by the cells of a Cartesian grid of side h = `cell` l0 over the search
 box; its operator is the Galerkin product A1 = P^T K P (P = piecewise-constant prolongation), accumulated from
-the particle matrix by one segment sum per step, and stored as a (2m+1)^d stencil per cell, m = ceil(re_lap/h).
+the particle matrix by segment sums every step, and stored as a (2m+1)^d stencil per cell, m = ceil(re_lap/h).
 Coarser levels aggregate 2^d cells (Galerkin again, now a 3^d stencil) until at most `coarsest` cells remain,
-which are solved exactly (dense Cholesky). Smoothing is damped Jacobi, the same number of sweeps before and after
-the coarse correction, so the cycle is a symmetric positive definite preconditioner for CG. Grid cells without
-unknowns are identity rows that never receive a residual. Everything is arrays of static shape, so the cycle runs
-under jit, vmap (batched sweeps) and inside `custom_linear_solve`.
+which are solved exactly (dense inverse from a Cholesky factor). Smoothing is damped Jacobi, the same number of
+sweeps before and after the coarse correction, so the cycle is a symmetric positive definite preconditioner for
+CG. Grid cells without unknowns are identity rows that never receive a residual. Everything has a static
+shape, so the cycle runs under jit, vmap (batched sweeps) and inside `custom_linear_solve`.
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ class MultigridLayout:
 
 
 def make_layout(origin: np.ndarray, box: np.ndarray, l0: float, re_lap: float, cell: float = 4.0,
-                coarsest: int = 400, omega: float = 0.7, sweeps: int = 1) -> MultigridLayout:
+                coarsest: int = 10, omega: float = 0.8, sweeps: int = 1) -> MultigridLayout:
     """Grid levels over the box [origin, origin + box]: cells of side `cell` l0, then 2^d aggregation."""
     h = cell * l0
     shape = tuple(int(math.ceil(b / h)) for b in np.asarray(box))
@@ -112,14 +112,13 @@ class Hierarchy:
 
     cell: jnp.ndarray  # (N,) flat level-1 cell of each unknown particle, level-1 size for the others
     stencils: tuple  # per grid level, shape + (S,)
-    coarse_factor: jnp.ndarray  # Cholesky factor of the coarsest level (dense)
+    coarse_inverse: jnp.ndarray  # inverse of the coarsest level (dense, from its Cholesky factor, once per step)
 
 
 def build(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offdiag: jnp.ndarray,
           diag: jnp.ndarray, unknown: jnp.ndarray) -> Hierarchy:
     """Aggregate the particle matrix K = diag - offdiag (over unknowns) into the grid hierarchy."""
     lv = layout.levels[0]
-    n = position.shape[0]
     shape = jnp.asarray(lv.shape)
     ci = jnp.clip(jnp.floor((position - jnp.asarray(layout.origin, position.dtype)) / layout.h).astype(jnp.int32),
                   0, shape - 1)
@@ -128,18 +127,20 @@ def build(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offd
     # stencil slot of every pair: offset of j's cell from i's cell
     r = lv.radius
     width = 2 * r + 1
-    cj = jnp.concatenate([ci, jnp.zeros((1, ci.shape[1]), ci.dtype)], axis=0)[idx]
-    off = jnp.clip(cj - ci[:, None, :], -r, r) + r
     slot = jnp.zeros(idx.shape, jnp.int32)
-    for k in range(ci.shape[1]):
-        slot = slot * width + off[..., k]
+    for k in range(ci.shape[1]):  # one scalar gather per axis (an (N, K, d) gather is slow on the CPU)
+        cj = jnp.concatenate([ci[:, k], jnp.zeros(1, ci.dtype)])[idx]
+        slot = slot * width + jnp.clip(cj - ci[:, k, None], -r, r) + r
     n_slots = width ** ci.shape[1]
-    seg = jnp.where(offdiag != 0, cell[:, None] * n_slots + slot, lv.size * n_slots)
-    a1 = jax.ops.segment_sum((-offdiag).ravel(), seg.ravel(), num_segments=(lv.size + 1) * n_slots)
     centre = n_slots // 2
-    a1 = a1 + jax.ops.segment_sum(jnp.where(unknown, diag, 0.0), cell * n_slots + centre,
-                                  num_segments=(lv.size + 1) * n_slots)
-    a = a1[: lv.size * n_slots].reshape(lv.shape + (n_slots,))
+    # per-particle row sums by stencil slot (a segment sum into N x S bins, nearly sorted), then one segment sum
+    # of the (N, S) rows into cells; masked dense sums per slot or one scatter into cell bins cost 3-5x more here
+    n = idx.shape[0]
+    seg = (jnp.arange(n, dtype=jnp.int32)[:, None] * n_slots + slot).ravel()
+    per_particle = jax.ops.segment_sum((-offdiag).ravel(), seg, num_segments=n * n_slots).reshape(n, n_slots)
+    per_particle = per_particle.at[:, centre].add(jnp.where(unknown, diag, 0.0))
+    a1 = jax.ops.segment_sum(per_particle, cell, num_segments=lv.size + 1)
+    a = a1[: lv.size].reshape(lv.shape + (n_slots,))
     stencils = [a]
     for fine, coarse in zip(layout.levels[:-1], layout.levels[1:], strict=True):
         stencils.append(_coarsen(stencils[-1], fine, coarse))
@@ -149,8 +150,9 @@ def build(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offd
     dense = jnp.zeros((last.size, last.size), a.dtype).at[rows, cols].add(flat_a[rows, slots])
     empty = jnp.diagonal(dense) == 0
     dense = dense + jnp.diag(jnp.where(empty, 1.0, 0.0).astype(a.dtype))
-    del n
-    return Hierarchy(cell=cell, stencils=tuple(stencils), coarse_factor=jnp.linalg.cholesky(dense))
+    factor = jnp.linalg.cholesky(dense)
+    inverse = jax.scipy.linalg.cho_solve((factor, True), jnp.eye(last.size, dtype=dense.dtype))
+    return Hierarchy(cell=cell, stencils=tuple(stencils), coarse_inverse=inverse)
 
 
 def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callable, diag: jnp.ndarray,
@@ -194,8 +196,7 @@ def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callab
 
     def coarse_solve(b):
         last = levels[-1]
-        y = jax.scipy.linalg.cho_solve((hier.coarse_factor, True), b.ravel())
-        return y.reshape(last.shape)
+        return (hier.coarse_inverse @ b.ravel()).reshape(last.shape)  # small: cheaper than two triangular solves
 
     def grid_cycle(k, b):
         lv = levels[k]

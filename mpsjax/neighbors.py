@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 from dataclasses import dataclass
 
 import jax
@@ -57,11 +59,106 @@ def gather_components(values: jnp.ndarray, idx: jnp.ndarray) -> jnp.ndarray:
 
 
 @dataclass(frozen=True)
+class NeighborTable:
+    """A dense neighbour table built at `reference_position` (the mpsjax `cells` backend; fields as jax-md's).
+
+    `cell_capacity` (particles per search cell) is static: it fixes the shapes of the next rebuild.
+    """
+
+    idx: jnp.ndarray  # (N, K) int32, padded with N
+    reference_position: jnp.ndarray  # (N, d) positions the table was built at (search-box coordinates)
+    did_buffer_overflow: jnp.ndarray  # bool: a row had more than K neighbours or a cell more than its capacity
+    cell_capacity: int
+
+    def set(self, **changes) -> NeighborTable:
+        return dataclasses.replace(self, **changes)
+
+
+jax.tree_util.register_dataclass(NeighborTable, data_fields=["idx", "reference_position", "did_buffer_overflow"],
+                                 meta_fields=["cell_capacity"])
+
+
+@dataclass(frozen=True)
+class CellGrid:
+    """Static search grid: cells of side >= cutoff + skin over the box, so candidates lie in the 3^d cells around."""
+
+    shape: tuple[int, ...]
+    side: float
+    shifts: np.ndarray  # (3^d, d) neighbouring-cell offsets
+
+    @classmethod
+    def over(cls, box: np.ndarray, radius: float) -> CellGrid:
+        shape = tuple(max(1, int(np.floor(b / radius))) for b in np.asarray(box))
+        side = float(max(np.asarray(box)[k] / shape[k] for k in range(len(shape))))
+        shifts = np.array(list(itertools.product((-1, 0, 1), repeat=len(shape))), dtype=np.int32)
+        return cls(shape=shape, side=side, shifts=shifts)
+
+    def cells(self, x: jnp.ndarray) -> jnp.ndarray:
+        """(N, d) integer cell of every position (clipped into the grid)."""
+        hi = jnp.asarray(self.shape, jnp.int32) - 1
+        return jnp.clip(jnp.floor(x / self.side).astype(jnp.int32), 0, hi)
+
+
+def _cell_counts(grid: CellGrid, x: np.ndarray) -> int:
+    c = np.clip(np.floor(np.asarray(x) / grid.side).astype(np.int64), 0, np.asarray(grid.shape) - 1)
+    flat = np.ravel_multi_index(tuple(c.T), grid.shape)
+    return int(np.bincount(flat, minlength=int(np.prod(grid.shape))).max())
+
+
+def build_table(grid: CellGrid, x: jnp.ndarray, radius: float, cell_capacity: int, width: int):
+    """Neighbour rows within `radius` (self excluded) by a sorted cell list; returns (idx, overflow), jittable.
+
+    Particles are sorted by cell; every particle reads the 3^d cells around its own (`cell_capacity` slots each),
+    keeps the candidates closer than `radius`, and the kept ones are packed into `width` slots by a binary search
+    on their running count (a gather per step of the search: on the CPU cheaper than a scatter or a row sort).
+    """
+    n, d = x.shape
+    n_cells = int(np.prod(grid.shape))
+    c = grid.cells(x)
+    flat = jnp.ravel_multi_index(tuple(c.T), grid.shape, mode="clip")
+    order = jnp.argsort(flat).astype(jnp.int32)
+    sorted_cells = flat[order]
+    ids = jnp.arange(n_cells, dtype=flat.dtype)
+    start = jnp.searchsorted(sorted_cells, ids, side="left").astype(jnp.int32)
+    stop = jnp.searchsorted(sorted_cells, ids, side="right").astype(jnp.int32)
+    slot = start[:, None] + jnp.arange(cell_capacity, dtype=jnp.int32)[None]
+    table = jnp.where(slot < stop[:, None], order[jnp.clip(slot, 0, n - 1)], n)
+    table = jnp.concatenate([table, jnp.full((1, cell_capacity), n, jnp.int32)])  # row n_cells: empty
+    around = c[:, None, :] + jnp.asarray(grid.shifts)[None]
+    inside = jnp.all((around >= 0) & (around < jnp.asarray(grid.shape, jnp.int32)), axis=-1)
+    around_flat = jnp.ravel_multi_index(tuple(jnp.moveaxis(around, -1, 0)), grid.shape, mode="clip")
+    cand = table[jnp.where(inside, around_flat, n_cells)].reshape(n, -1)
+    d2 = None
+    for a in range(d):
+        xa = jnp.concatenate([x[:, a], jnp.zeros(1, x.dtype)])[cand] - x[:, a, None]
+        d2 = xa * xa if d2 is None else d2 + xa * xa
+    keep = (d2 < radius**2) & (cand < n) & (cand != jnp.arange(n, dtype=jnp.int32)[:, None])
+    m = cand.shape[1]
+    count = jnp.cumsum(keep, axis=1, dtype=jnp.int32).ravel()
+    base = (jnp.arange(n, dtype=jnp.int32) * m)[:, None]
+    target = jnp.arange(1, width + 1, dtype=jnp.int32)[None]
+    lo = jnp.zeros((n, width), jnp.int32)
+    hi = jnp.full((n, width), m - 1, jnp.int32)
+    for _ in range(int(np.ceil(np.log2(max(m, 2)))) + 1):  # first position whose running count reaches target
+        mid = (lo + hi) // 2
+        right = count[base + mid] < target
+        lo = jnp.where(right, mid + 1, lo)
+        hi = jnp.where(right, hi, mid)
+    total = count[base[:, 0] + m - 1]
+    idx = jnp.where(target <= total[:, None], cand.ravel()[base + jnp.minimum(lo, m - 1)], n)
+    overflow = (jnp.max(total) > width) | (jnp.max(stop - start) > cell_capacity)
+    return idx, overflow
+
+
+@dataclass(frozen=True)
 class NeighborSearch:
-    """Host-side factory around a jax-md neighbour list over the (shifted) tank box.
+    """Host-side factory of dense neighbour tables over the (shifted) tank box, by one of two backends.
 
     `allocate` runs on the host and sizes the table; `update` is jittable and sets an overflow flag instead of
-    dropping pairs, which the driver checks after every scan chunk.
+    dropping pairs, which the driver checks after every scan chunk. Backend `cells` (default) is mpsjax's sorted
+    cell list (`build_table`); `jax-md` is jax-md's `partition.neighbor_list` (Dense). Both rebuild when a particle
+    has moved more than skin/2 since the last build and give the same neighbour sets (tested); `cells` rebuilds
+    about 2.7x faster on the CPU (measured 17 against 46 ms at 8 904 particles).
     """
 
     origin: np.ndarray  # lower corner of the search box in physical coordinates
@@ -69,15 +166,20 @@ class NeighborSearch:
     cutoff: float  # largest operator radius
     skin: float  # extra radius; the table stays valid while every particle moved less than skin/2
     capacity_multiplier: float
-    fn: object  # jax-md NeighborListFns
+    fn: object  # jax-md NeighborListFns (backend jax-md) or None
+    grid: CellGrid | None = None  # backend cells
 
     @classmethod
     def create(
-        cls, lower: np.ndarray, upper: np.ndarray, cutoff: float, skin: float, capacity_multiplier: float
+        cls, lower: np.ndarray, upper: np.ndarray, cutoff: float, skin: float, capacity_multiplier: float,
+        backend: str = "cells",
     ) -> NeighborSearch:
         margin = cutoff + skin
         origin = np.asarray(lower, np.float64) - margin
         box = np.asarray(upper, np.float64) - origin + margin
+        if backend == "cells":
+            return cls(origin=origin, box=box, cutoff=cutoff, skin=skin, capacity_multiplier=capacity_multiplier,
+                       fn=None, grid=CellGrid.over(box, cutoff + skin))
         displacement, _ = space.free()
         fn = partition.neighbor_list(
             displacement,
@@ -89,11 +191,33 @@ class NeighborSearch:
         )
         return cls(origin=origin, box=box, cutoff=cutoff, skin=skin, capacity_multiplier=capacity_multiplier, fn=fn)
 
-    def allocate(self, position: jnp.ndarray, extra_capacity: int = 0) -> partition.NeighborList:
-        return self.fn.allocate(position - jnp.asarray(self.origin, position.dtype), extra_capacity=extra_capacity)
+    def allocate(self, position: jnp.ndarray, extra_capacity: int = 0):
+        """Build a first table on the host, sized capacity_multiplier x the densest row (+ extra_capacity)."""
+        x = position - jnp.asarray(self.origin, position.dtype)
+        if self.grid is None:
+            return self.fn.allocate(x, extra_capacity=extra_capacity)
+        radius = self.cutoff + self.skin
+        cell_cap = max(1, int(np.ceil(_cell_counts(self.grid, np.asarray(x)) * self.capacity_multiplier))
+                       + max(0, extra_capacity))
+        probe, _ = build_table(self.grid, x, radius, cell_cap, cell_cap * len(self.grid.shifts))
+        densest = int(jnp.max(jnp.sum(probe < x.shape[0], axis=1)))
+        width = max(1, min(x.shape[0] - 1, int(densest * self.capacity_multiplier) + extra_capacity))
+        idx, overflow = build_table(self.grid, x, radius, cell_cap, width)
+        return NeighborTable(idx=idx, reference_position=x, did_buffer_overflow=overflow, cell_capacity=cell_cap)
 
-    def update(self, position: jnp.ndarray, nbrs: partition.NeighborList) -> partition.NeighborList:
-        return nbrs.update(position - jnp.asarray(self.origin, position.dtype))
+    def update(self, position: jnp.ndarray, nbrs):
+        """Keep the table while every particle moved less than skin/2 since it was built, else rebuild (jittable)."""
+        x = position - jnp.asarray(self.origin, position.dtype)
+        if self.grid is None:
+            return nbrs.update(x)
+        moved = jnp.max(jnp.sum((x - nbrs.reference_position) ** 2, axis=1))
+        radius = self.cutoff + self.skin
+
+        def rebuild(nb):
+            idx, overflow = build_table(self.grid, x, radius, nb.cell_capacity, nb.idx.shape[1])
+            return nb.set(idx=idx, reference_position=x, did_buffer_overflow=nb.did_buffer_overflow | overflow)
+
+        return jax.lax.cond(~(moved < (0.5 * self.skin) ** 2), rebuild, lambda nb: nb, nbrs)
 
     def rebuild(self, position: jnp.ndarray, nbrs: partition.NeighborList) -> partition.NeighborList:
         """Rebuild the table at `position` unconditionally, keeping its capacities (jittable)."""

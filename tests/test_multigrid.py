@@ -133,7 +133,7 @@ def test_dam_break_with_multigrid_equals_jacobi_run():
             "time": {"dt": 5e-4, "end": 0.1, "output_every": 0.05},
             "pressure": {"tolerance": 1e-10},
             "probes": {"pressure": [{"name": "P1", "position": [0.0, 0.005]}]}}
-    base = run(load_config(case))
+    base = run(load_config(case, ["pressure.preconditioner=jacobi"]))
     mg = run(load_config(case, ["pressure.preconditioner=multigrid"]))
     pj, pm = base.probes["P1"], mg.probes["P1"]
     assert np.max(np.abs(pj)) > 1000  # the column base under about 0.2 m of water

@@ -96,10 +96,10 @@ def test_a_failing_member_is_recorded_and_the_others_finish(tmp_path):
 
 
 def test_batched_neighbour_overflow_is_re_run_not_ignored():
-    # a table 12 slots short of what the first positions need overflows at once; the batch grows every table
+    # a table 20 slots short (37 < 44 needed by the first positions) overflows at once; the batch grows every table
     # and re-runs the chunk, so the answers equal those of a roomy table
     base = dict(BASE, time={"dt": 5e-4, "end": 0.05, "output_every": 0.025})
-    tight = sweep(base, "pressure.c_s", [1.5, 3.0], extra_capacity=-12)
+    tight = sweep(base, "pressure.c_s", [1.5, 3.0], extra_capacity=-20)
     roomy = sweep(base, "pressure.c_s", [1.5, 3.0])
     assert tight.reallocations >= 1 and roomy.reallocations == 0
     for a, b in zip(tight.members, roomy.members, strict=True):

@@ -1,0 +1,82 @@
+"""Neighbour tables: the `cells` backend finds the same pairs as jax-md, reuses its table and flags overflow."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mpsjax  # noqa: F401
+from mpsjax.config import load_config
+from mpsjax.model import build_model
+
+MINI = {"case": "mini", "particle_spacing": 0.01, "reference_height": 0.24, "tank": {"length": 0.4, "height": 0.4},
+        "fluid": {"blocks": [[0, 0, 0.12, 0.24]]}, "probes": {"pressure": []}}
+
+
+def _rows(idx, n):
+    idx = np.asarray(idx)
+    return [set(r[r < n].tolist()) for r in idx]
+
+
+@pytest.fixture(scope="module")
+def models():
+    cells, state, _ = build_model(load_config(MINI))
+    jaxmd, _, _ = build_model(load_config(MINI, ["neighbors.backend=jax-md"]))
+    return cells, jaxmd, state
+
+
+def _scrambled(model, state, amount):
+    fluid = jnp.asarray(model.kind == 0)[:, None]
+    noise = jax.random.uniform(jax.random.PRNGKey(3), state.position.shape, minval=-amount, maxval=amount)
+    return state.position + jnp.where(fluid, noise, 0.0)
+
+
+@pytest.mark.parametrize("amount", [0.0, 0.4])
+def test_cells_backend_finds_the_same_pairs_as_jax_md(models, amount):
+    cells, jaxmd, state = models
+    x = _scrambled(cells, state, amount * cells.l0)
+    a = cells.search.allocate(x)
+    b = jaxmd.search.allocate(x)
+    n = x.shape[0]
+    assert not bool(a.did_buffer_overflow)
+    assert _rows(a.idx, n) == _rows(b.idx, n)
+    # every pair closer than the search radius, and no other, by brute force
+    d = np.linalg.norm(np.asarray(x)[:, None] - np.asarray(x)[None], axis=-1)
+    radius = cells.search.cutoff + cells.search.skin
+    want = [set(np.nonzero((row < radius) & (np.arange(n) != i))[0].tolist()) for i, row in enumerate(d)]
+    assert _rows(a.idx, n) == want
+
+
+def test_table_is_kept_for_small_moves_and_rebuilt_for_large_ones(models):
+    cells, _, state = models
+    search = cells.search
+    nb = search.allocate(state.position)
+    update = jax.jit(search.update)
+    small = state.position.at[0, 0].add(0.4 * search.skin)  # < skin/2: keep
+    kept = update(small, nb)
+    assert np.array_equal(np.asarray(kept.reference_position), np.asarray(nb.reference_position))
+    large = _scrambled(cells, state, 0.4 * cells.l0).at[0, 0].add(0.6 * search.skin)
+    rebuilt = update(large, nb)
+    assert not np.array_equal(np.asarray(rebuilt.reference_position), np.asarray(nb.reference_position))
+    n = state.position.shape[0]
+    assert _rows(rebuilt.idx, n) == _rows(search.allocate(large).idx, n)
+    assert not bool(rebuilt.did_buffer_overflow)
+
+
+def test_overflow_is_flagged_for_a_full_row_or_a_full_cell(models):
+    cells, _, state = models
+    search = cells.search
+    roomy = search.allocate(state.position)
+    n = state.position.shape[0]
+    densest = int(jnp.max(jnp.sum(roomy.idx < n, axis=1)))
+    exact = dataclasses.replace(search, capacity_multiplier=1.0)
+    assert exact.allocate(state.position).idx.shape[1] == densest
+    assert not bool(exact.rebuild(state.position, exact.allocate(state.position)).did_buffer_overflow)
+    tight = exact.allocate(state.position, extra_capacity=-1)  # one slot short of the densest row
+    assert bool(tight.did_buffer_overflow)
+    assert bool(exact.rebuild(state.position, tight).did_buffer_overflow)
+    fluid = np.nonzero(cells.kind == 0)[0]
+    crowded = state.position.at[fluid[:200]].set(jnp.asarray([0.05, 0.05]) + 1e-4 * jnp.arange(200)[:, None])
+    assert bool(search.rebuild(crowded, roomy).did_buffer_overflow)
