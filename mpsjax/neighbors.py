@@ -99,6 +99,33 @@ class CellGrid:
         return jnp.clip(jnp.floor(x / self.side).astype(jnp.int32), 0, hi)
 
 
+def compact_rows(keep: jnp.ndarray, width: int, *arrays: jnp.ndarray, fill=None):
+    """Pack the kept entries of every row of (N, M) arrays, in order, into `width` slots (jittable).
+
+    Returns (packed arrays, largest kept count); rows with more than `width` kept entries lose the rest, so the
+    caller flags overflow when the count exceeds `width`. Slot k of row i is the first position whose running
+    count of kept entries reaches k + 1, found by a binary search: a flat gather per halving, which on the CPU is
+    cheaper than a scatter or a per-row sort.
+    """
+    n, m = keep.shape
+    count = jnp.cumsum(keep, axis=1, dtype=jnp.int32).ravel()
+    base = (jnp.arange(n, dtype=jnp.int32) * m)[:, None]
+    target = jnp.arange(1, width + 1, dtype=jnp.int32)[None]
+    lo = jnp.zeros((n, width), jnp.int32)
+    hi = jnp.full((n, width), m - 1, jnp.int32)
+    for _ in range(int(np.ceil(np.log2(max(m, 2)))) + 1):
+        mid = (lo + hi) // 2
+        right = count[base + mid] < target
+        lo = jnp.where(right, mid + 1, lo)
+        hi = jnp.where(right, hi, mid)
+    total = count[base[:, 0] + m - 1]
+    src = base + jnp.minimum(lo, m - 1)
+    present = target <= total[:, None]
+    fill = (0,) * len(arrays) if fill is None else fill
+    packed = tuple(jnp.where(present, a.ravel()[src], f) for a, f in zip(arrays, fill, strict=True))
+    return packed, jnp.max(total)
+
+
 def _cell_counts(grid: CellGrid, x: np.ndarray) -> int:
     c = np.clip(np.floor(np.asarray(x) / grid.side).astype(np.int64), 0, np.asarray(grid.shape) - 1)
     flat = np.ravel_multi_index(tuple(c.T), grid.shape)
@@ -133,20 +160,8 @@ def build_table(grid: CellGrid, x: jnp.ndarray, radius: float, cell_capacity: in
         xa = jnp.concatenate([x[:, a], jnp.zeros(1, x.dtype)])[cand] - x[:, a, None]
         d2 = xa * xa if d2 is None else d2 + xa * xa
     keep = (d2 < radius**2) & (cand < n) & (cand != jnp.arange(n, dtype=jnp.int32)[:, None])
-    m = cand.shape[1]
-    count = jnp.cumsum(keep, axis=1, dtype=jnp.int32).ravel()
-    base = (jnp.arange(n, dtype=jnp.int32) * m)[:, None]
-    target = jnp.arange(1, width + 1, dtype=jnp.int32)[None]
-    lo = jnp.zeros((n, width), jnp.int32)
-    hi = jnp.full((n, width), m - 1, jnp.int32)
-    for _ in range(int(np.ceil(np.log2(max(m, 2)))) + 1):  # first position whose running count reaches target
-        mid = (lo + hi) // 2
-        right = count[base + mid] < target
-        lo = jnp.where(right, mid + 1, lo)
-        hi = jnp.where(right, hi, mid)
-    total = count[base[:, 0] + m - 1]
-    idx = jnp.where(target <= total[:, None], cand.ravel()[base + jnp.minimum(lo, m - 1)], n)
-    overflow = (jnp.max(total) > width) | (jnp.max(stop - start) > cell_capacity)
+    (idx,), total = compact_rows(keep, width, cand, fill=(n,))
+    overflow = (total > width) | (jnp.max(stop - start) > cell_capacity)
     return idx, overflow
 
 

@@ -80,3 +80,21 @@ def test_overflow_is_flagged_for_a_full_row_or_a_full_cell(models):
     fluid = np.nonzero(cells.kind == 0)[0]
     crowded = state.position.at[fluid[:200]].set(jnp.asarray([0.05, 0.05]) + 1e-4 * jnp.arange(200)[:, None])
     assert bool(search.rebuild(crowded, roomy).did_buffer_overflow)
+
+
+def test_compact_rows_packs_kept_entries_in_order_and_reports_the_largest_count():
+    from mpsjax.neighbors import compact_rows
+
+    rng = np.random.default_rng(0)
+    keep = rng.random((50, 23)) < 0.3
+    values = rng.normal(size=(50, 23))
+    ids = np.tile(np.arange(23), (50, 1))
+    width = 9
+    (v, i), most = compact_rows(jnp.asarray(keep), width, jnp.asarray(values), jnp.asarray(ids), fill=(0.0, -1))
+    assert int(most) == keep.sum(axis=1).max() > width  # some rows overflow, and the count says so
+    for r in range(50):
+        want = ids[r][keep[r]][:width]
+        got = np.asarray(i[r])
+        assert np.array_equal(got[: len(want)], want) and np.all(got[len(want):] == -1)
+        assert np.allclose(np.asarray(v[r])[: len(want)], values[r][keep[r]][:width])
+
