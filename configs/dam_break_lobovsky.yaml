@@ -24,6 +24,9 @@ pressure:
   gamma: 0.01                  # relaxation coefficient of O-PND / O-PND-DF
   gradient: corrected          # minimum-pressure gradient with a corrective matrix | minimum | plain
   tolerance: 1.0e-6            # PCG relative residual
+  preconditioner: multigrid    # multigrid (cell-aggregation V-cycle, ~7x fewer iterations here) | jacobi
+neighbors:
+  backend: cells               # cells (mpsjax sorted cell list) | jax-md (jax-md partition.neighbor_list)
 probes:
   pressure:                    # Lobovsky's sensors on the far wall x = 1.61 m; P1 has experimental data
     - {name: P1, position: [1.61, 0.003], reference: lobovsky2014_H300_sensor1.csv}

@@ -1,10 +1,11 @@
-"""Pressure Poisson equation: matrix-free MPS Laplacian, Dirichlet rows, Jacobi-preconditioned CG.
+"""Pressure Poisson equation: matrix-free MPS Laplacian, Dirichlet rows, preconditioned CG.
 
 The PPE  <lap P>_i - rho alpha/dt^2 P_i = S_i  is solved in its negated, symmetric positive definite form K P = f
 (K = -lap + rho alpha/dt^2, f = -S) over the unknowns (fluid and wall particles that are not on the free surface).
 Free-surface rows are Dirichlet (P = 0) and dummy rows are identity, so one fixed-size vector holds everything.
-The Krylov loop is our own (it reports iterations, which `jax.scipy.sparse.linalg.cg` does not) and is wrapped
-in `jax.lax.custom_linear_solve`, so derivatives through the solve are implicit (another solve), not unrolled.
+The preconditioner is Jacobi or the multigrid V-cycle of `mpsjax.multigrid`. The Krylov loop is our own (it
+reports iterations, which `jax.scipy.sparse.linalg.cg` does not) and is wrapped in `jax.lax.custom_linear_solve`,
+so derivatives through the solve are implicit (another solve), not unrolled.
 """
 
 from __future__ import annotations
