@@ -42,6 +42,22 @@ def _dense(fn, n):
     return np.stack([np.asarray(fn(jnp.eye(n)[i])) for i in range(n)], axis=1)
 
 
+def _stencil_matrix(a, level):
+    """Dense matrix of a grid stencil (level.shape + (S,)); also returns the coefficients pointing off the grid."""
+    a = np.asarray(a).reshape(level.size, -1)
+    dense = np.zeros((level.size, level.size))
+    outside = []
+    for c in range(level.size):
+        ci = np.array(np.unravel_index(c, level.shape))
+        for s, o in enumerate(level.offsets):
+            j = ci + o
+            if np.all(j >= 0) and np.all(j < level.shape):
+                dense[c, np.ravel_multi_index(tuple(j), level.shape)] += a[c, s]
+            else:
+                outside.append((c, s))
+    return dense, outside
+
+
 @pytest.mark.parametrize("cell", [2.0, 4.0])
 def test_cycle_is_symmetric_positive_definite(cell):
     model, pos, k = _system(dict(TANK, particle_spacing=0.02), perturb=0.2)
@@ -68,14 +84,7 @@ def test_first_level_is_the_galerkin_product():
     p = np.zeros((n, lv.size))
     p[np.arange(n)[unk], cell[unk]] = 1.0
     galerkin = p.T @ kd @ p
-    a = np.asarray(hier.stencils[0]).reshape(lv.size, -1)
-    rebuilt = np.zeros_like(galerkin)
-    for c in range(lv.size):
-        ci = np.array(np.unravel_index(c, lv.shape))
-        for s, o in enumerate(lv.offsets):
-            j = ci + o
-            if np.all(j >= 0) and np.all(j < lv.shape):
-                rebuilt[c, np.ravel_multi_index(tuple(j), lv.shape)] += a[c, s]
+    rebuilt, _ = _stencil_matrix(hier.stencils[0], lv)
     assert np.allclose(rebuilt, galerkin, atol=1e-9 * np.abs(galerkin).max())
 
 
@@ -83,31 +92,19 @@ def test_coarsening_is_the_galerkin_product_of_aggregation():
     fine = multigrid.GridLevel((5, 4), 2)
     coarse = multigrid.GridLevel((3, 2), 1)
     rng = np.random.default_rng(1)
-    a = rng.normal(size=fine.shape + (len(fine.offsets),))
-    dense = np.zeros((fine.size, fine.size))
-    for c in range(fine.size):
-        ci = np.array(np.unravel_index(c, fine.shape))
-        for s, o in enumerate(fine.offsets):
-            j = ci + o
-            if np.all(j >= 0) and np.all(j < fine.shape):
-                dense[c, np.ravel_multi_index(tuple(j), fine.shape)] += a[tuple(ci) + (s,)]
-            else:
-                a[tuple(ci) + (s,)] = 0.0  # coefficients pointing outside the grid do not exist
+    a = rng.normal(size=(fine.size, len(fine.offsets)))
+    dense, outside = _stencil_matrix(a, fine)
+    for c, s in outside:
+        a[c, s] = 0.0  # coefficients pointing outside the grid do not exist
+    a = a.reshape(fine.shape + (len(fine.offsets),))
     p = np.zeros((fine.size, coarse.size))
     for c in range(fine.size):
         ci = np.array(np.unravel_index(c, fine.shape))
         p[c, np.ravel_multi_index(tuple(ci // 2), coarse.shape)] = 1.0
     want = p.T @ dense @ p
     got_st = np.asarray(multigrid._coarsen(jnp.asarray(a), fine, coarse)).reshape(coarse.size, -1)
-    got = np.zeros_like(want)
-    for c in range(coarse.size):
-        ci = np.array(np.unravel_index(c, coarse.shape))
-        for s, o in enumerate(coarse.offsets):
-            j = ci + o
-            if np.all(j >= 0) and np.all(j < coarse.shape):
-                got[c, np.ravel_multi_index(tuple(j), coarse.shape)] += got_st[c, s]
-            else:
-                assert abs(got_st[c, s]) < 1e-12
+    got, outside = _stencil_matrix(got_st, coarse)
+    assert all(abs(got_st[c, s]) < 1e-12 for c, s in outside)
     assert np.allclose(got, want)
 
 
