@@ -108,7 +108,7 @@ def _coarsen(a: jnp.ndarray, fine: GridLevel, coarse: GridLevel) -> jnp.ndarray:
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class Hierarchy:
-    """Per-step numeric part: cell of every unknown particle, grid stencils and the coarsest factor."""
+    """Per-step numeric part: cell of every unknown particle, grid stencils and the coarsest inverse."""
 
     cell: jnp.ndarray  # (N,) flat level-1 cell of each unknown particle, level-1 size for the others
     stencils: tuple  # per grid level, shape + (S,)
