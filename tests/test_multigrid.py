@@ -4,15 +4,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from poisson_case import poisson_system
 
 import mpsjax  # noqa: F401
 from mpsjax import multigrid, ppe
 from mpsjax.config import load_config
-from mpsjax.geometry import DUMMY
-from mpsjax.kernel import weight
 from mpsjax.model import build_model
-from mpsjax.neighbors import gather, pair_geometry
-from mpsjax.operators import number_density
 
 TANK = {"case": "t", "particle_spacing": 0.01, "reference_height": 0.2, "tank": {"length": 0.4, "height": 0.3},
         "fluid": {"blocks": [[0, 0, 0.4, 0.2]]}, "probes": {"pressure": []}}
@@ -26,15 +23,7 @@ def _system(cfg_dict, perturb=0.0):
         fluid = jnp.asarray(model.kind == 0)[:, None]
         noise = jax.random.uniform(jax.random.PRNGKey(0), pos.shape, minval=-perturb, maxval=perturb)
         pos = pos + jnp.where(fluid, noise * model.l0, 0.0)
-    nbrs = model.search.allocate(pos)
-    pairs = pair_geometry(pos, nbrs.idx)
-    carrier = jnp.asarray(model.kind != DUMMY)
-    n = number_density(weight(pairs.r, model.c_pnd.re))
-    unknown = carrier & (n >= 0.97 * model.c_pnd.n0)
-    carrier_j = gather(carrier, pairs.idx, fill=False)
-    w = jnp.where(carrier_j, weight(pairs.r, model.c_lap.re), 0.0)
-    coef = 4 / (model.c_lap.lambda0 * model.c_lap.n0)
-    system = ppe.assemble(pairs.idx, w, coef, unknown, carrier_j, 1e-4 * coef)  # ~ rho alpha / dt^2
+    system, _ = poisson_system(model, pos, lambda coef: 1e-4 * coef)  # ~ rho alpha / dt^2
     return model, pos, system
 
 

@@ -4,15 +4,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from poisson_case import poisson_system
 
 import mpsjax  # noqa: F401
 from mpsjax import ppe
 from mpsjax.config import load_config
-from mpsjax.geometry import DUMMY
-from mpsjax.kernel import weight
 from mpsjax.model import build_model
-from mpsjax.neighbors import gather, pair_geometry
-from mpsjax.operators import number_density
 
 TINY = {"case": "t", "particle_spacing": 0.02, "reference_height": 0.2, "tank": {"length": 0.3, "height": 0.3},
         "fluid": {"blocks": [[0, 0, 0.3, 0.2]]}, "probes": {"pressure": []}}
@@ -22,15 +19,7 @@ TINY = {"case": "t", "particle_spacing": 0.02, "reference_height": 0.2, "tank": 
 def system():
     cfg = load_config(TINY)
     model, state, params = build_model(cfg)
-    nbrs = model.search.allocate(state.position)
-    pairs = pair_geometry(state.position, nbrs.idx)
-    carrier = jnp.asarray(model.kind != DUMMY)
-    n = number_density(weight(pairs.r, model.c_pnd.re))
-    unknown = carrier & (n >= 0.97 * model.c_pnd.n0)
-    carrier_j = gather(carrier, pairs.idx, fill=False)
-    w = jnp.where(carrier_j, weight(pairs.r, model.c_lap.re), 0.0)
-    coef = 4 / (model.c_lap.lambda0 * model.c_lap.n0)
-    return ppe.assemble(pairs.idx, w, coef, unknown, carrier_j, 1e-3), unknown
+    return poisson_system(model, state.position, 1e-3)
 
 
 def _dense(sys_):
