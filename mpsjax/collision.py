@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from mpsjax.neighbors import Pairs, component_sum, gather, gather_components
+from mpsjax.neighbors import Pairs, component_sum
 
 
 def collide(velocity: jnp.ndarray, pairs: Pairs, movable: jnp.ndarray, distance: float,
@@ -15,9 +15,9 @@ def collide(velocity: jnp.ndarray, pairs: Pairs, movable: jnp.ndarray, distance:
     momentum conserved pairwise) and 1 for a fixed wall/dummy partner. All pairs use pre-collision velocities.
     """
     e = pairs.xij / jnp.where(pairs.valid, pairs.r, 1.0)[None]
-    u_j = gather_components(velocity, pairs.idx)
+    u_j = pairs.neighbour_components(velocity)
     vn = component_sum((velocity.T[:, :, None] - u_j) * e)
     hit = pairs.valid & (pairs.r < distance) & (vn > 0)
-    mu = jnp.where(gather(movable, pairs.idx, fill=False), 0.5, 1.0)
+    mu = jnp.where(pairs.neighbour_values(movable, fill=False), 0.5, 1.0)
     du = -jnp.sum(jnp.where(hit, (1 + restitution) * mu * vn, 0.0)[None] * e, axis=2).T
     return jnp.where(movable[:, None], velocity + du, velocity)

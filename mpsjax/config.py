@@ -110,6 +110,19 @@ class NeighborConfig:
 
 
 @dataclass(frozen=True)
+class MultiresConfig:
+    enabled: bool = _spec(False, doc="two resolutions: particle_spacing inside fine_region, twice it outside")
+    fine_region: list = _spec([], doc="fine box [x0, y0, x1, y1], m; .inf / -.inf for a half-plane; finite "
+                                      "edges on multiples of 2 particle_spacing")
+    spare: float = _spec(0.25, lo=0.0, hi=4.0, doc="spare fluid slots per resolution for particles crossing the "
+                                                    "border, as a fraction of all fluid expressed in it")
+    max_conversions: int = _spec(64, lo=1, hi=100000, doc="resolution changes of each kind per step at most "
+                                                           "(the rest wait a step)")
+    restart: int = _spec(10, lo=2, hi=500, doc="GMRES restart length; iterations are counted in whole restart cycles "
+                                              "(the multiresolution PPE is asymmetric)")
+
+
+@dataclass(frozen=True)
 class MultigridConfig:
     cell: float = _spec(4.0, lo=1.0, hi=16.0, doc="side of the first-level aggregation cells, in l0")
     sweeps: int = _spec(1, lo=1, hi=8, doc="damped-Jacobi sweeps before and after each coarse correction")
@@ -163,6 +176,7 @@ class Config:
     collision: CollisionConfig = _spec(default_factory=CollisionConfig)
     neighbors: NeighborConfig = _spec(default_factory=NeighborConfig)
     multigrid: MultigridConfig = _spec(default_factory=MultigridConfig)
+    multires: MultiresConfig = _spec(default_factory=MultiresConfig)
     probes: ProbesConfig = _spec(default_factory=ProbesConfig)
 
 
@@ -333,6 +347,7 @@ def _validate(cfg: Config) -> None:
     k = cfg.kernel
     if not (k.re_pnd <= k.re_lap and k.re_grad <= k.re_lap):
         raise ConfigError(f"kernel.re_lap: {k.re_lap} must be the largest radius (>= re_pnd, re_grad)")
+    _validate_multires(cfg)
     names = set()
     for p in cfg.probes.pressure + cfg.probes.water_level:
         if p.name in names:
@@ -354,6 +369,33 @@ def _validate(cfg: Config) -> None:
             raise ConfigError(f"probes.water_level.{i}.x: {g.x} must lie in [0, {t.length}]")
     if cfg.probes.surge_front and cfg.column_width is None:
         raise ConfigError("column_width: required (m) when probes.surge_front is true")
+
+
+def _validate_multires(cfg: Config) -> None:
+    m = cfg.multires
+    if not m.enabled:
+        return
+    lc = 2 * cfg.particle_spacing
+    box = m.fine_region
+    if not (isinstance(box, list) and len(box) == 4 and all(isinstance(v, (int, float)) for v in box)):
+        raise ConfigError(f"multires.fine_region: expected [x0, y0, x1, y1] in m (.inf allowed), got {box!r}")
+    x0, y0, x1, y1 = box
+    if not (x1 > x0 and y1 > y0):
+        raise ConfigError(f"multires.fine_region: {box} must have x1 > x0 and y1 > y0")
+    for name, v in zip(("x0", "y0", "x1", "y1"), box, strict=True):
+        if abs(v) != float("inf") and abs(round(v / lc) * lc - v) > 1e-6 * lc:
+            raise ConfigError(f"multires.fine_region.{name}: {v} m must be a multiple of the coarse spacing "
+                              f"2 x particle_spacing = {lc} m (the two lattices must be aligned)")
+    t = cfg.tank
+    for key, length in (("tank.length", t.length), ("tank.height", t.height)):
+        if abs(round(length / lc) * lc - length) > 1e-6 * lc:
+            raise ConfigError(f"{key}: {length} m must be a whole multiple of the coarse spacing {lc} m "
+                              "(multires.enabled)")
+    inside = max(x0, 0.0) < min(x1, t.length) and max(y0, 0.0) < min(y1, t.height)
+    covers = x0 <= 0 and y0 <= 0 and x1 >= t.length and y1 >= t.height
+    if not inside or covers:
+        raise ConfigError(f"multires.fine_region: {box} must cover part of the tank [0, {t.length}] x "
+                          f"[0, {t.height}], not none or all of it")
 
 
 def load_config(source: str | Path | dict | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:

@@ -48,3 +48,69 @@ def build_tank(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
     position = (ij + 0.5) * l0
     kind = np.concatenate([np.full(len(fluid_ij), FLUID), wall_kind]).astype(np.int8)
     return position, kind
+
+
+def build_multires_tank(cfg: Config, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Positions, kinds and the fine count of a two-resolution tank: fine (l0) inside the box [lo, hi], coarse
+    (2 l0) elsewhere; fine particles first (fluid, then walls), then coarse ones.
+
+    The lattices are aligned: a coarse particle sits on the fine-lattice node of the upper-right cell of its 2x2
+    block, (2k + 3/2) l0, so the refined coarse side continues the fine lattice up to the free surface (the top
+    coarse row is level with the top fine row); at the bottom and left walls the missing fine row is the
+    midpoint of the wall-fluid edges. The coarse subdomain is shifted by l0/2 (its wall surfaces lie l0/2 in
+    front of the fine ones). Walls take the resolution of the
+    fluid they bound; fine walls have twice the layers, so both sides are equally deep across the border.
+    """
+    lf = cfg.particle_spacing
+    lc = 2 * lf
+    t = cfg.tank
+    length, height = t.length, t.height
+    eps = lf / 4
+
+    def in_fine(c):
+        p = np.clip(c, eps, np.array([length, height]) - eps)
+        return bool(np.all(p > lo) and np.all(p < hi))
+
+    def in_fluid(c):
+        return any(x0 < c[0] < x1 and y0 < c[1] < y1 for x0, y0, x1, y1 in cfg.fluid.blocks)
+
+    def place(spacing, layers, at):
+        nx, ny = _cells(length, spacing, "tank.length"), _cells(height, spacing, "tank.height")
+        fluid, wall = [], []
+        for j in range(-layers, ny):
+            for i in range(-layers, nx + layers):
+                centre = (np.array([i, j]) + 0.5) * spacing
+                if in_fine(centre) != (spacing == lf):
+                    continue
+                lx = -i if i < 0 else (i - nx + 1 if i >= nx else 0)
+                layer = max(lx, -j if j < 0 else 0)
+                if layer == 0:
+                    if in_fluid(centre):
+                        fluid.append(at(i, j))
+                else:
+                    wall.append((at(i, j), WALL if layer <= t.wall_layers else DUMMY))
+        pos = np.array(fluid + [w for w, _ in wall]).reshape(-1, 2)
+        kind = np.array([FLUID] * len(fluid) + [k for _, k in wall], dtype=np.int8)
+        return pos, kind
+
+    fine_layers = 2 * (t.wall_layers + t.dummy_layers)
+    pf, kf = place(lf, fine_layers, lambda i, j: (np.array([i, j]) + 0.5) * lf)
+    pc, kc = place(lc, t.wall_layers + t.dummy_layers, lambda i, j: (2 * np.array([i, j]) + 1.5) * lf)
+    return np.concatenate([pf, pc]), np.concatenate([kf, kc]), len(pf)
+
+
+def two_resolution_block(length: float, height: float, border: float, l0: float, perturb: float = 0.0,
+                         seed: int = 0) -> tuple[np.ndarray, int]:
+    """Aligned fine (x < border, spacing l0) and coarse (x > border, 2 l0) lattices filling [0, length] x
+    [0, height], fine first; `perturb` moves every particle by a uniform random offset of up to perturb * its l0
+    per component. For standalone checks of the border map (report Fig. 6)."""
+    nx, ny = _cells(border, 2 * l0, "border"), _cells(height, 2 * l0, "height")
+    fine = [(i + 0.5, j + 0.5) for j in range(2 * ny) for i in range(2 * nx)]
+    nc = _cells(length - border, 2 * l0, "length - border")
+    coarse = [(2 * (nx + i) + 1.5, 2 * j + 1.5) for j in range(ny) for i in range(nc)]  # aligned as in the tank
+    pos = np.array(fine + coarse) * l0
+    if perturb > 0:
+        rng = np.random.default_rng(seed)
+        scale = np.where(np.arange(len(pos)) < len(fine), l0, 2 * l0)[:, None]
+        pos = pos + rng.uniform(-perturb, perturb, pos.shape) * scale
+    return pos, len(fine)

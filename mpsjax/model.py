@@ -11,9 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpsjax.config import Config
-from mpsjax.geometry import FLUID, build_tank
+from mpsjax.geometry import FLUID, build_multires_tank, build_tank
 from mpsjax.kernel import LatticeConstants, lattice_constants
 from mpsjax.multigrid import MultigridLayout, make_layout
+from mpsjax.multires import BorderMapping
 from mpsjax.neighbors import NeighborSearch
 from mpsjax.probes import Probes, build_probes
 from mpsjax.sources import SourceTerm, make_source
@@ -30,6 +31,7 @@ class ParticleState:
     pressure: jnp.ndarray  # (N,) Pa
     time: jnp.ndarray  # () s
     step: jnp.ndarray  # () int
+    active: jnp.ndarray | None = None  # (N,) bool slot in use (multiresolution: spare slots for conversions)
 
 
 @jax.tree_util.register_dataclass
@@ -65,6 +67,12 @@ class Model:
     lower: np.ndarray  # bounding box of the wall particles: a fluid particle outside has escaped
     upper: np.ndarray
     multigrid: MultigridLayout | None = None  # grid hierarchy of the multigrid preconditioner
+    scale: np.ndarray | None = None  # (N,) particle spacing / l0 (1 fine, 2 coarse) of a multiresolution model
+    park: np.ndarray | None = None  # where inactive (spare) slots wait, outside the tank
+
+    @property
+    def multires(self) -> bool:
+        return self.scale is not None
 
     @property
     def n_particles(self) -> int:
@@ -72,6 +80,7 @@ class Model:
 
     @property
     def n_fluid(self) -> int:
+        """Fluid slots (a multiresolution model counts its spare slots too)."""
         return int((self.kind == FLUID).sum())
 
 
@@ -88,7 +97,16 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
     """Resolve a validated config into the static model, the initial state and the parameters."""
     dtype = jnp.float64 if cfg.precision == "float64" else jnp.float32
     l0 = cfg.particle_spacing
-    position, kind = build_tank(cfg)
+    mr = cfg.multires
+    if mr.enabled:
+        lo, hi = np.array(mr.fine_region[:2], float), np.array(mr.fine_region[2:], float)
+        position, kind, n_fine = build_multires_tank(cfg, lo, hi)
+        n_ff = int(np.sum(kind[:n_fine] == FLUID))
+        n_cf = int(np.sum(kind[n_fine:] == FLUID))
+        spare_f = int(np.ceil(mr.spare * (n_ff + 4 * n_cf)))
+        spare_c = int(np.ceil(mr.spare * (n_cf + n_ff / 4)))
+    else:
+        position, kind = build_tank(cfg)
     dim = position.shape[1]
     k = cfg.kernel
     c_pnd, c_grad, c_lap = (lattice_constants(re, l0, dim) for re in (k.re_pnd, k.re_grad, k.re_lap))
@@ -100,19 +118,37 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
         is_surface = partial(_pnd_count, n0=c_pnd.n0, beta=fs.beta, count0=c_lap.count, beta_count=fs.beta_count)
     lower, upper = position.min(axis=0) - 0.5 * l0, position.max(axis=0) + 0.5 * l0
     upper[1] = max(upper[1], cfg.tank.height) + 0.5 * cfg.tank.height  # room above the walls for splashes
-    search = NeighborSearch.create(lower, upper, cutoff=c_lap.re, skin=cfg.neighbors.skin * l0,
-                                   capacity_multiplier=cfg.neighbors.capacity_multiplier, backend=cfg.neighbors.backend)
+    scale = park = None
+    active = None
+    if mr.enabled:  # border map rebuilt every step; the asymmetric PPE is solved by GMRES
+        park = np.asarray(lower, np.float64) - 0.25 * l0  # spare slots wait below the tank's corner
+        position = np.concatenate([position[:n_fine], np.tile(park, (spare_f, 1)), position[n_fine:],
+                                   np.tile(park, (spare_c, 1))])
+        kind = np.concatenate([kind[:n_fine], np.full(spare_f, FLUID, np.int8), kind[n_fine:],
+                               np.full(spare_c, FLUID, np.int8)])
+        active = np.concatenate([np.ones(n_fine, bool), np.zeros(spare_f, bool),
+                                 np.ones(len(kind) - n_fine - spare_f - spare_c, bool), np.zeros(spare_c, bool)])
+        n_fine += spare_f
+        search = BorderMapping.create(lower, upper, lo, hi, l0, n_fine, len(kind), re_max=k.re_lap,
+                                      skin=cfg.neighbors.skin, capacity_multiplier=cfg.neighbors.capacity_multiplier)
+        scale = search.scale
+    else:
+        search = NeighborSearch.create(lower, upper, cutoff=c_lap.re, skin=cfg.neighbors.skin * l0,
+                                       capacity_multiplier=cfg.neighbors.capacity_multiplier,
+                                       backend=cfg.neighbors.backend)
     mg = None
-    if cfg.pressure.preconditioner == "multigrid":
+    if cfg.pressure.preconditioner == "multigrid":  # multiresolution: coarse rows reach twice as far
         m = cfg.multigrid
-        mg = make_layout(search.origin, search.box, l0, c_lap.re, cell=m.cell, coarsest=m.coarsest,
-                         omega=m.omega, sweeps=m.sweeps)
+        mg = make_layout(search.origin, search.box, l0, c_lap.re * (2 if mr.enabled else 1), cell=m.cell,
+                         coarsest=m.coarsest, omega=m.omega, sweeps=m.sweeps, symmetric=not mr.enabled)
     model = Model(cfg=cfg, l0=l0, dim=dim, dtype=dtype, kind=kind, c_pnd=c_pnd, c_grad=c_grad, c_lap=c_lap,
                   source=make_source(cfg.pressure.source, cfg.pressure.pnd), is_surface=is_surface, search=search,
-                  probes=build_probes(cfg, position, kind), lower=lower, upper=upper, multigrid=mg)
+                  probes=build_probes(cfg, position, kind, None if scale is None else scale * l0),
+                  lower=lower, upper=upper, multigrid=mg, scale=scale, park=park)
     n = len(kind)
     state = ParticleState(position=jnp.asarray(position, dtype), velocity=jnp.zeros((n, dim), dtype),
-                          pressure=jnp.zeros(n, dtype), time=jnp.asarray(0.0, dtype), step=jnp.asarray(0))
+                          pressure=jnp.zeros(n, dtype), time=jnp.asarray(0.0, dtype), step=jnp.asarray(0),
+                          active=None if active is None else jnp.asarray(active))
     return model, state, make_params(cfg, dtype)
 
 

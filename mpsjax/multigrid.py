@@ -49,11 +49,15 @@ class MultigridLayout:
     omega: float  # damped-Jacobi weight
     sweeps: int  # smoothing sweeps before and after each coarse correction
     coarse_map: tuple  # numpy (rows, cols, stencil slot) of the coarsest level's dense matrix
+    symmetric: bool = True  # K symmetric (single resolution): coarsest inverse from Cholesky, else from LU
 
 
 def make_layout(origin: np.ndarray, box: np.ndarray, l0: float, re_lap: float, cell: float = 4.0,
-                coarsest: int = 10, omega: float = 0.8, sweeps: int = 1) -> MultigridLayout:
-    """Grid levels over the box [origin, origin + box]: cells of side `cell` l0, then 2^d aggregation."""
+                coarsest: int = 10, omega: float = 0.8, sweeps: int = 1, symmetric: bool = True) -> MultigridLayout:
+    """Grid levels over the box [origin, origin + box]: cells of side `cell` l0, then 2^d aggregation.
+
+    `re_lap` is the longest reach of a matrix row; `symmetric=False` (multiresolution) inverts the coarsest
+    level by LU, and the cycle is then a preconditioner for GMRES rather than CG."""
     h = cell * l0
     shape = tuple(int(math.ceil(b / h)) for b in np.asarray(box))
     levels = [GridLevel(shape, int(math.ceil(re_lap / h - 1e-12)))]
@@ -71,7 +75,7 @@ def make_layout(origin: np.ndarray, box: np.ndarray, l0: float, re_lap: float, c
                 slots.append(s)
     coarse_map = (np.array(rows), np.array(cols), np.array(slots))
     return MultigridLayout(origin=np.asarray(origin, np.float64), h=h, levels=tuple(levels), omega=omega,
-                           sweeps=sweeps, coarse_map=coarse_map)
+                           sweeps=sweeps, coarse_map=coarse_map, symmetric=symmetric)
 
 
 def _stencil_apply(a: jnp.ndarray, x: jnp.ndarray, level: GridLevel) -> jnp.ndarray:
@@ -150,8 +154,11 @@ def build(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offd
     dense = jnp.zeros((last.size, last.size), a.dtype).at[rows, cols].add(flat_a[rows, slots])
     empty = jnp.diagonal(dense) == 0
     dense = dense + jnp.diag(jnp.where(empty, 1.0, 0.0).astype(a.dtype))
-    factor = jnp.linalg.cholesky(dense)
-    inverse = jax.scipy.linalg.cho_solve((factor, True), jnp.eye(last.size, dtype=dense.dtype))
+    if layout.symmetric:
+        factor = jnp.linalg.cholesky(dense)
+        inverse = jax.scipy.linalg.cho_solve((factor, True), jnp.eye(last.size, dtype=dense.dtype))
+    else:
+        inverse = jnp.linalg.inv(dense)
     return Hierarchy(cell=cell, stencils=tuple(stencils), coarse_inverse=inverse)
 
 

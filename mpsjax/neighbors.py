@@ -22,10 +22,28 @@ class Pairs:
     axis is several times slower (measured 2.8 ms against 0.4 ms for the distances of 8 904 x 57 pairs).
     """
 
-    idx: jnp.ndarray  # (N, K) int, padded with N
+    idx: jnp.ndarray  # (N, K) int, padded with N (N + F with fictitious neighbours)
     valid: jnp.ndarray  # (N, K) bool
     xij: jnp.ndarray  # (d, N, K) r_j - r_i, component-major
     r: jnp.ndarray  # (N, K) |r_j - r_i|
+    parents: jnp.ndarray | None = None  # (F, 2) real particles behind each fictitious neighbour (multiresolution)
+
+    def extend(self, values: jnp.ndarray) -> jnp.ndarray:
+        """Values of the real particles followed by those of the fictitious ones: the mean of the two parents
+        (report Part 2, refinement), or for booleans true only where both parents are."""
+        if self.parents is None:
+            return values
+        a, b = values[self.parents[:, 0]], values[self.parents[:, 1]]
+        fict = (a & b) if values.dtype == jnp.bool_ else 0.5 * (a + b)
+        return jnp.concatenate([values, fict], axis=0)
+
+    def neighbour_values(self, values: jnp.ndarray, fill=0.0) -> jnp.ndarray:
+        """(N,) values -> (N, K) values of every neighbour slot (fictitious neighbours interpolated)."""
+        return gather(self.extend(values), self.idx, fill=fill)
+
+    def neighbour_components(self, values: jnp.ndarray) -> jnp.ndarray:
+        """(N, d) values -> (d, N, K) per component (fictitious neighbours interpolated)."""
+        return gather_components(self.extend(values), self.idx)
 
 
 def pair_geometry(position: jnp.ndarray, idx: jnp.ndarray) -> Pairs:
@@ -139,28 +157,49 @@ def build_table(grid: CellGrid, x: jnp.ndarray, radius: float, cell_capacity: in
     keeps the candidates closer than `radius`, and the kept ones are packed into `width` slots by a binary search
     on their running count (a gather per step of the search: on the CPU cheaper than a scatter or a row sort).
     """
-    n, d = x.shape
+    n = x.shape[0]
+    return build_pairs(grid, x, x, radius, cell_capacity, width, self_index=jnp.arange(n, dtype=jnp.int32))
+
+
+def build_pairs(grid: CellGrid, queries: jnp.ndarray, points: jnp.ndarray, radius: float | jnp.ndarray,
+                cell_capacity: int, width: int, eligible: jnp.ndarray | None = None,
+                self_index: jnp.ndarray | None = None, query_mask: jnp.ndarray | None = None):
+    """Rows of `points` indices within `radius` of each query (the general form of `build_table`), jittable.
+
+    `eligible` (M,) bool leaves points out (they are not even binned, so they cannot fill a cell); `self_index`
+    (Q,) is the point index of each query, excluded from its own row; rows of queries outside `query_mask` stay
+    empty. Rows are padded with M = len(points).
+    """
+    n, d = queries.shape
+    m = points.shape[0]
     n_cells = int(np.prod(grid.shape))
-    c = grid.cells(x)
-    flat = jnp.ravel_multi_index(tuple(c.T), grid.shape, mode="clip")
+    flat = jnp.ravel_multi_index(tuple(grid.cells(points).T), grid.shape, mode="clip")
+    if eligible is not None:
+        flat = jnp.where(eligible, flat, n_cells)  # a bucket after every real cell: never read
     order = jnp.argsort(flat).astype(jnp.int32)
     sorted_cells = flat[order]
     ids = jnp.arange(n_cells, dtype=flat.dtype)
     start = jnp.searchsorted(sorted_cells, ids, side="left").astype(jnp.int32)
     stop = jnp.searchsorted(sorted_cells, ids, side="right").astype(jnp.int32)
     slot = start[:, None] + jnp.arange(cell_capacity, dtype=jnp.int32)[None]
-    table = jnp.where(slot < stop[:, None], order[jnp.clip(slot, 0, n - 1)], n)
-    table = jnp.concatenate([table, jnp.full((1, cell_capacity), n, jnp.int32)])  # row n_cells: empty
+    table = jnp.where(slot < stop[:, None], order[jnp.clip(slot, 0, m - 1)], m)
+    table = jnp.concatenate([table, jnp.full((1, cell_capacity), m, jnp.int32)])  # row n_cells: empty
+    c = grid.cells(queries)
     around = c[:, None, :] + jnp.asarray(grid.shifts)[None]
     inside = jnp.all((around >= 0) & (around < jnp.asarray(grid.shape, jnp.int32)), axis=-1)
     around_flat = jnp.ravel_multi_index(tuple(jnp.moveaxis(around, -1, 0)), grid.shape, mode="clip")
     cand = table[jnp.where(inside, around_flat, n_cells)].reshape(n, -1)
     d2 = None
     for a in range(d):
-        xa = jnp.concatenate([x[:, a], jnp.zeros(1, x.dtype)])[cand] - x[:, a, None]
+        xa = jnp.concatenate([points[:, a], jnp.zeros(1, points.dtype)])[cand] - queries[:, a, None]
         d2 = xa * xa if d2 is None else d2 + xa * xa
-    keep = (d2 < radius**2) & (cand < n) & (cand != jnp.arange(n, dtype=jnp.int32)[:, None])
-    (idx,), total = compact_rows(keep, width, cand, fill=(n,))
+    r2 = jnp.asarray(radius) ** 2
+    keep = (d2 < (r2[:, None] if r2.ndim == 1 else r2)) & (cand < m)
+    if self_index is not None:
+        keep = keep & (cand != self_index[:, None])
+    if query_mask is not None:
+        keep = keep & query_mask[:, None]
+    (idx,), total = compact_rows(keep, width, cand, fill=(m,))
     overflow = (total > width) | (jnp.max(stop - start) > cell_capacity)
     return idx, overflow
 
@@ -219,6 +258,10 @@ class NeighborSearch:
         width = max(1, min(x.shape[0] - 1, int(densest * self.capacity_multiplier) + extra_capacity))
         idx, overflow = build_table(self.grid, x, radius, cell_cap, width)
         return NeighborTable(idx=idx, reference_position=x, did_buffer_overflow=overflow, cell_capacity=cell_cap)
+
+    def pairs(self, position: jnp.ndarray, nbrs) -> Pairs:
+        """Pair geometry of the table at `position`."""
+        return pair_geometry(position, nbrs.idx)
 
     def update(self, position: jnp.ndarray, nbrs):
         """Keep the table while every particle moved less than skin/2 since it was built, else rebuild (jittable)."""

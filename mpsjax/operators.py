@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from mpsjax.neighbors import Pairs, component_sum, gather, gather_components
+from mpsjax.neighbors import Pairs, component_sum
 
 
 def number_density(weights: jnp.ndarray) -> jnp.ndarray:
@@ -24,7 +24,7 @@ def gradient(phi: jnp.ndarray, pairs: Pairs, weights: jnp.ndarray, n0: float, ph
     """
     dim = pairs.xij.shape[0]
     ref = phi if phi_ref is None else phi_ref
-    diff = gather(phi, pairs.idx) - ref[:, None]
+    diff = pairs.neighbour_values(phi) - ref[:, None]
     coef = jnp.where(weights > 0, diff * weights / jnp.where(weights > 0, pairs.r**2, 1.0), 0.0)
     return (dim / n0) * jnp.sum(coef[None] * pairs.xij, axis=2).T
 
@@ -32,17 +32,17 @@ def gradient(phi: jnp.ndarray, pairs: Pairs, weights: jnp.ndarray, n0: float, ph
 def laplacian(phi: jnp.ndarray, pairs: Pairs, weights: jnp.ndarray, n0: float, lambda0: float) -> jnp.ndarray:
     """<lap phi>_i = 2d/(lambda0 n0) sum_j (phi_j - phi_i) w_ij, for scalar (N,) or vector (N, d) fields."""
     dim = pairs.xij.shape[0]
-    c = 2 * dim / (lambda0 * n0)
+    c = 2 * dim / (lambda0 * n0)  # a number, or (N,) per row (multiresolution)
     if phi.ndim == 1:
-        return c * jnp.sum((gather(phi, pairs.idx) - phi[:, None]) * weights, axis=1)
-    diff = gather_components(phi, pairs.idx) - phi.T[:, :, None]
-    return c * jnp.sum(diff * weights[None], axis=2).T
+        return c * jnp.sum((pairs.neighbour_values(phi) - phi[:, None]) * weights, axis=1)
+    diff = pairs.neighbour_components(phi) - phi.T[:, :, None]
+    return (c * jnp.sum(diff * weights[None], axis=2)).T
 
 
 def divergence(u: jnp.ndarray, pairs: Pairs, weights: jnp.ndarray, n0: float) -> jnp.ndarray:
     """<div u>_i = d/n0 sum_j (u_j - u_i) . x_ij w_ij / r_ij^2."""
     dim = pairs.xij.shape[0]
-    du = gather_components(u, pairs.idx) - u.T[:, :, None]
+    du = pairs.neighbour_components(u) - u.T[:, :, None]
     proj = component_sum(du * pairs.xij)
     coef = jnp.where(weights > 0, proj * weights / jnp.where(weights > 0, pairs.r**2, 1.0), 0.0)
     return (dim / n0) * jnp.sum(coef, axis=1)

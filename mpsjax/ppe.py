@@ -113,3 +113,45 @@ def solve(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: float, ma
     info = SolveInfo(iterations=iters, residual=jax.lax.stop_gradient(rel),
                      converged=jax.lax.stop_gradient(rel <= 10 * tol))
     return p, info
+
+
+def solve_gmres(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: float, restart: int,
+                maxiter: int, precondition: Callable | None = None):
+    """Solve the asymmetric K P = f of a multiresolution model by restarted GMRES(restart), Jacobi-preconditioned.
+
+    Each cycle is one call of `jax.scipy.sparse.linalg.gmres` (maxiter=1, 'batched': `restart` Arnoldi steps);
+    our loop around it stops on the true residual ||f - K P|| <= tol ||f|| or after maxiter Krylov steps and
+    reports iterations = cycles x restart. Wrapped in `custom_linear_solve`; the transposed solve (derivatives)
+    runs the same cycles on K^T.
+    """
+    f = jnp.where(system.unknown, f, 0.0)
+    x0 = jax.lax.stop_gradient(jnp.where(system.unknown, x0, 0.0))
+    if precondition is None:
+        precondition = jacobi(jax.lax.stop_gradient(system))
+    max_cycles = max(1, -(-maxiter // restart))
+
+    def cycles(mv, b, x_start):
+        thresh = tol * jnp.sqrt(jnp.vdot(b, b))
+
+        def cond(c):
+            _, res, k = c
+            return (res > thresh) & (k < max_cycles)
+
+        def body(c):
+            x, _, k = c
+            x, _ = jax.scipy.sparse.linalg.gmres(mv, b, x, tol=0.0, atol=0.0, restart=restart, maxiter=1,
+                                                 M=precondition, solve_method="batched")
+            return x, jnp.sqrt(jnp.sum((b - mv(x)) ** 2)), k + 1
+
+        res0 = jnp.sqrt(jnp.sum((b - mv(x_start)) ** 2))
+        x, _, k = jax.lax.while_loop(cond, body, (x_start, res0, jnp.asarray(0)))
+        return x, k * restart
+
+    p, iters = jax.lax.custom_linear_solve(system.matvec, f, lambda mv, b: cycles(mv, b, x0),
+                                           lambda mv, b: cycles(mv, b, jnp.zeros_like(b)), has_aux=True)
+    fnorm = jnp.sqrt(jnp.vdot(f, f))
+    res = jnp.sqrt(jnp.sum((f - system.matvec(p)) ** 2))
+    rel = jnp.where(fnorm > 0, res / jnp.where(fnorm > 0, fnorm, 1.0), res)
+    info = SolveInfo(iterations=iters, residual=jax.lax.stop_gradient(rel),
+                     converged=jax.lax.stop_gradient(rel <= 10 * tol))
+    return p, info

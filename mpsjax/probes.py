@@ -65,9 +65,11 @@ class Probes:
         return out
 
 
-def build_probes(cfg: Config, position: np.ndarray, kind: np.ndarray) -> Probes:
-    """Resolve the configured probes against the initial particles."""
+def build_probes(cfg: Config, position: np.ndarray, kind: np.ndarray, spacing: np.ndarray | None = None) -> Probes:
+    """Resolve the configured probes against the initial particles; `spacing` (N,) is each particle's l0 where
+    resolutions differ (multiresolution), so the first wall layer and the footprint follow the local lattice."""
     l0 = cfg.particle_spacing
+    sp = np.full(len(position), l0) if spacing is None else np.asarray(spacing, np.float64)
     length = cfg.tank.length
     names, units, kinds, attrs = [], [], [], []
     wall_rows, wall_slots, kpts, kslots = [], [], [], []
@@ -83,14 +85,14 @@ def build_probes(cfg: Config, position: np.ndarray, kind: np.ndarray) -> Probes:
             a["reference"] = p.reference
         side = abs(x - length) < 1e-9 or abs(x) < 1e-9  # side wall (tangential = y) or bottom (tangential = x)
         if p.method == "wall":
-            if side:
-                normal_d = np.abs(position[:, 0] - (x + (l0 / 2 if x > 0 else -l0 / 2)))
+            if side:  # depth behind the wall surface
+                behind = (position[:, 0] - x) if x > 0 else (x - position[:, 0])
                 tang = np.abs(position[:, 1] - y)
             else:  # bottom
-                normal_d = np.abs(position[:, 1] + l0 / 2)
+                behind = -position[:, 1]
                 tang = np.abs(position[:, 0] - x)
-            first = wall & (normal_d < 1e-6 * l0 + 1e-12)
-            half = max(p.size, l0) / 2 + 1e-9 * l0
+            first = wall & (behind > 0) & (behind < sp)  # the first layer of the local lattice
+            half = np.maximum(p.size, sp) / 2 + 1e-9 * l0
             sel = first & (tang <= half)
             if not sel.any():
                 cand = np.where(first)[0]

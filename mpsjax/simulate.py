@@ -54,6 +54,9 @@ def _first_failure(d: dict, model: Model, fail_run: int, max_failed: int) -> tup
             return k, (f"{where}: {int(d['escaped'][k])} fluid particle(s) left the domain "
                        f"{np.round(model.lower, 4)}..{np.round(model.upper, 4)}; first: particle {i} at "
                        f"{np.round(x, 4)} m"), fail_run
+        if d["out_of_slots"][k]:
+            return k, (f"{where}: fluid particles crossed the resolution border but no spare slot was left; raise "
+                       f"multires.spare (now {model.cfg.multires.spare}, allowed 0..4)"), fail_run
         fail_run = 0 if d["ppe_converged"][k] else fail_run + 1
         if fail_run >= max_failed:
             return k, (f"{where}: PPE did not converge for {fail_run} consecutive steps (last: "
@@ -82,7 +85,7 @@ def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | Non
     model, state, default_params = build_model(cfg)
     params = default_params if params is None else params
     n_total, per_chunk = _plan(cfg)
-    nbrs = model.search.allocate(state.position, extra_capacity=extra_capacity)
+    nbrs = allocate_neighbors(model, state, extra_capacity)
     chunks: dict[int, Callable] = {}
     writer, path = open_writer(model, state, out_dir) if out_dir is not None else (None, None)
     all_diags: list[dict] = []
@@ -103,7 +106,7 @@ def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | Non
                     break
                 realloc += 1  # re-run the chunk from its start with a larger table (never silently wrong)
                 extra += max(4, nbrs.idx.shape[1] // 4)
-                nbrs = model.search.allocate(state.position, extra_capacity=extra)
+                nbrs = allocate_neighbors(model, state, extra)
                 if realloc > 50:
                     raise SimulationError(f"step {done}: neighbour list keeps overflowing after {realloc} "
                                           "re-allocations")
@@ -139,6 +142,14 @@ def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | Non
                      reallocations=realloc, path=path)
 
 
+def allocate_neighbors(model: Model, state: ParticleState, extra_capacity: int = 0):
+    """The first neighbour table (or border map) of a state, on the host; spare slots of a multiresolution
+    model are left out."""
+    if model.multires:
+        return model.search.allocate(state.position, extra_capacity=extra_capacity, active=state.active)
+    return model.search.allocate(state.position, extra_capacity=extra_capacity)
+
+
 def open_writer(model: Model, state: ParticleState, out_dir: str | Path, cfg: Config | None = None):
     """Create DIR/result.h5 (+ .xmf) with the case attributes, config and initial snapshot; `cfg` defaults to
     the model's (a batched sweep member passes its own, which differs only in a parameter)."""
@@ -168,5 +179,8 @@ def _append(writer, model: Model, d: dict) -> None:
 
 
 def _snapshot(writer, model: Model, state: ParticleState) -> None:
-    writer.write_snapshot(float(state.time), np.asarray(state.position), np.asarray(state.velocity),
-                          np.asarray(state.pressure), model.kind)
+    """Write the particles in use (a multiresolution model leaves out its parked spare slots)."""
+    keep = np.ones(model.n_particles, bool) if state.active is None else np.asarray(state.active)
+    extra = {} if model.scale is None else {"spacing": (model.scale * model.l0)[keep]}  # each particle's l0
+    writer.write_snapshot(float(state.time), np.asarray(state.position)[keep], np.asarray(state.velocity)[keep],
+                          np.asarray(state.pressure)[keep], model.kind[keep], **extra)

@@ -9,6 +9,7 @@ Order (Koshizuka & Oka 1996 with the report's source terms):
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -16,12 +17,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mpsjax import multigrid, ppe
+from mpsjax import multigrid, multires, ppe
 from mpsjax.collision import collide
 from mpsjax.geometry import DUMMY, FLUID
 from mpsjax.kernel import weight
 from mpsjax.model import Model, Params, ParticleState
-from mpsjax.neighbors import gather, pair_geometry
 from mpsjax.operators import corrective_matrix, divergence, gradient, laplacian, neighbour_count, number_density
 
 
@@ -42,6 +42,8 @@ class StepDiagnostics:
     worst: jnp.ndarray  # index of the first escaped or non-finite particle (0 if none)
     worst_position: jnp.ndarray  # (d,) its position
     probes: jnp.ndarray  # (n_probes,)
+    converted: jnp.ndarray  # particles that changed resolution at this step (multiresolution)
+    out_of_slots: jnp.ndarray  # a crossing particle could not change resolution: no spare slot left
 
 
 @jax.tree_util.register_dataclass
@@ -78,6 +80,63 @@ class Stages(NamedTuple):
     correct: Callable  # (state, problem, pressure, info, nbrs, params) -> (state, diagnostics)
 
 
+class RowConstants(NamedTuple):
+    """Radii, lambda0, l0 and the Laplacian coefficient of every row: numbers, or per-row arrays ((N, 1) radii,
+    (N,) the rest) in a multiresolution model, where each particle uses its own resolution."""
+
+    re_pnd: object
+    re_grad: object
+    re_lap: object
+    lambda0: object
+    l0: object
+    lap_coef: object
+
+
+def row_constants(model: Model) -> RowConstants:
+    """The per-row constants; n0 needs none (the kernel is scale-free, so n0 is the same on both lattices)."""
+    re_n, re_g, re_l = model.c_pnd.re, model.c_grad.re, model.c_lap.re
+    lam0, l0 = model.c_lap.lambda0, model.l0
+    if model.multires:
+        scale = jnp.asarray(model.scale, model.dtype)
+        re_n, re_g, re_l = (re * scale[:, None] for re in (re_n, re_g, re_l))
+        lam0, l0 = lam0 * scale**2, l0 * scale
+    return RowConstants(re_n, re_g, re_l, lam0, l0, 2 * model.dim / (lam0 * model.c_lap.n0))
+
+
+def assemble_pressure(model: Model, rows: RowConstants, pairs, nbrs, unknown: jnp.ndarray,
+                      shift) -> tuple[ppe.PoissonSystem, jnp.ndarray, jnp.ndarray]:
+    """K of the PPE over `unknown` (Laplacian weights of the non-dummy neighbours; multiresolution: asymmetric,
+    fictitious neighbours through their parents), with the carrier mask and Laplacian weights of every slot."""
+    carrier = jnp.asarray(model.kind) != DUMMY
+    carrier_j = pairs.neighbour_values(carrier, fill=False)
+    w_l = weight(pairs.r, rows.re_lap)
+    w_pp = jnp.where(carrier_j, w_l, 0.0)
+    if model.multires:
+        system = multires.assemble(pairs, w_pp, rows.lap_coef, unknown, carrier_j, shift, nbrs.fict_per_row)
+    else:
+        system = ppe.assemble(pairs.idx, w_pp, rows.lap_coef, unknown, carrier_j, shift)
+    return system, carrier_j, w_l
+
+
+def make_pressure_solve(model: Model) -> Callable:
+    """(K, f, x0, positions) -> (P, SolveInfo): PCG (single resolution) or GMRES (multiresolution, asymmetric K),
+    preconditioned by Jacobi or by the multigrid V-cycle built from a constant copy of K at every call."""
+    pc, layout = model.cfg.pressure, model.multigrid
+
+    def pressure_solve(system: ppe.PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, position: jnp.ndarray):
+        precondition = None
+        if layout is not None:  # the preconditioner carries no derivative
+            k = jax.lax.stop_gradient(system)
+            hier = multigrid.build(layout, jax.lax.stop_gradient(position), k.idx, k.offdiag, k.diag, k.unknown)
+            precondition = multigrid.make_preconditioner(layout, hier, k.matvec, k.diag, k.unknown)
+        if model.multires:
+            return ppe.solve_gmres(system, f, x0, pc.tolerance, model.cfg.multires.restart, pc.max_iterations,
+                                   precondition)
+        return ppe.solve(system, f, x0, pc.tolerance, pc.max_iterations, precondition)
+
+    return pressure_solve
+
+
 def make_substages(model: Model) -> Stages:
     """The parts of one step with every choice (source term, gradient, preconditioner) resolved outside jit."""
     cfg = model.cfg
@@ -85,29 +144,33 @@ def make_substages(model: Model) -> Stages:
     kind = jnp.asarray(model.kind)
     fluid = kind == FLUID
     carrier = kind != DUMMY
-    l0 = model.l0
-    re_n, re_g, re_l = model.c_pnd.re, model.c_grad.re, model.c_lap.re
-    n0_n, n0_g, n0_l, lam0 = model.c_pnd.n0, model.c_grad.n0, model.c_lap.n0, model.c_lap.lambda0
-    lap_coef = 2 * model.dim / (lam0 * n0_l)
+    n0_n, n0_g, n0_l = model.c_pnd.n0, model.c_grad.n0, model.c_lap.n0
+    rows = row_constants(model)
+    re_n, re_g, re_l, lam0, l0, lap_coef = rows
     source = model.source
     pc = cfg.pressure
     col = cfg.collision
+    collision_distance = col.distance * (l0[:, None] if model.multires else l0)
+    geometry = model.search.pairs
     hydrostatic_dummies = pc.dummy_term == "hydrostatic"
     lower = jnp.asarray(model.lower, dtype)
     upper = jnp.asarray(model.upper, dtype)
     probes = model.probes
-    layout = model.multigrid
 
     def gravity_vector(params):
         return jnp.concatenate([jnp.zeros(model.dim - 1, dtype), -params.gravity[None]])
 
+    def live(state: ParticleState) -> jnp.ndarray:
+        return jnp.ones(kind.shape, bool) if state.active is None else state.active
+
     def predict(state: ParticleState, nbrs, params: Params) -> Prediction:
         dt = params.dt
-        pt = pair_geometry(state.position, nbrs.idx)
+        moving = fluid & live(state)
+        pt = geometry(state.position, nbrs)
         n_t = number_density(weight(pt.r, re_n)) if source.pnd == "n^t" else None
         visc = params.viscosity * laplacian(state.velocity, pt, weight(pt.r, re_l), n0_l, lam0)
-        u_star = jnp.where(fluid[:, None], state.velocity + dt * (visc + gravity_vector(params)), state.velocity)
-        r_star = jnp.where(fluid[:, None], state.position + dt * u_star, state.position)
+        u_star = jnp.where(moving[:, None], state.velocity + dt * (visc + gravity_vector(params)), state.velocity)
+        r_star = jnp.where(moving[:, None], state.position + dt * u_star, state.position)
         return Prediction(u_star=u_star, r_star=r_star, n_t=n_t)
 
     def prepare(state: ParticleState, pred: Prediction, nbrs, params: Params) -> PressureProblem:
@@ -115,35 +178,31 @@ def make_substages(model: Model) -> Stages:
         dt, rho = params.dt, params.density
         gvec = gravity_vector(params)
         u_star = pred.u_star
-        ps = pair_geometry(pred.r_star, nbrs.idx)
+        here = live(state)
+        ps = geometry(pred.r_star, nbrs)
         if col.enabled:
-            u_star = collide(u_star, ps, fluid, col.distance * l0, col.restitution)
+            u_star = collide(u_star, ps, fluid & here, collision_distance, col.restitution)
         n_star = number_density(weight(ps.r, re_n))
-        surface = model.is_surface(n_star, neighbour_count(ps, re_l)) & carrier
-        unknown = carrier & ~surface
+        surface = model.is_surface(n_star, neighbour_count(ps, re_l)) & carrier & here
+        unknown = carrier & here & ~surface
         n_src = n_star if source.pnd == "n*" else pred.n_t
         div = divergence(u_star, ps, weight(ps.r, re_g), n0_g) if source.uses_divergence else None
         s = source(params, l0, n_src, n0_n, div)
-        carrier_j = gather(carrier, ps.idx, fill=False)
-        w_l = weight(ps.r, re_l)
+        shift = rho * params.compressibility / dt**2
+        system, carrier_j, w_l = assemble_pressure(model, rows, ps, nbrs, unknown, shift)
         f = -s
         if hydrostatic_dummies:  # dummy neighbour pressure extrapolated hydrostatically: known term to the rhs
             dummy_j = ps.valid & ~carrier_j
             g_dot_x = sum(gvec[a] * ps.xij[a] for a in range(model.dim))
             f = f + lap_coef * rho * jnp.sum(jnp.where(dummy_j, w_l * g_dot_x, 0.0), axis=1)
-        shift = rho * params.compressibility / dt**2
-        system = ppe.assemble(ps.idx, jnp.where(carrier_j, w_l, 0.0), lap_coef, unknown, carrier_j, shift)
         return PressureProblem(system=system, rhs=f, pairs=ps, u_star=u_star, r_star=pred.r_star,
                                surface=surface, unknown=unknown, carrier_j=carrier_j)
 
+    pressure_solve = make_pressure_solve(model)
+
     def solve(state: ParticleState, prob: PressureProblem):
-        """PCG from the previous pressure; negative pressure clamped to 0."""
-        precondition = None
-        if layout is not None:  # built from a constant copy of K: the preconditioner carries no derivative
-            k = jax.lax.stop_gradient(prob.system)
-            hier = multigrid.build(layout, jax.lax.stop_gradient(prob.r_star), k.idx, k.offdiag, k.diag, k.unknown)
-            precondition = multigrid.make_preconditioner(layout, hier, k.matvec, k.diag, k.unknown)
-        p, info = ppe.solve(prob.system, prob.rhs, state.pressure, pc.tolerance, pc.max_iterations, precondition)
+        """The PPE from the previous pressure; negative pressure clamped to 0."""
+        p, info = pressure_solve(prob.system, prob.rhs, state.pressure, prob.r_star)
         p = jnp.where(prob.unknown, p, 0.0)
         if pc.clamp_negative:
             p = jnp.maximum(p, 0.0)
@@ -157,25 +216,27 @@ def make_substages(model: Model) -> Stages:
         if pc.gradient == "plain":
             p_ref = p
         else:
-            p_ref = jnp.minimum(p, jnp.min(jnp.where(w_g > 0, gather(p, ps.idx), jnp.inf), axis=1))
+            p_ref = jnp.minimum(p, jnp.min(jnp.where(w_g > 0, ps.neighbour_values(p), jnp.inf), axis=1))
         grad_p = gradient(p, ps, w_g, n0_g, phi_ref=p_ref)
         if pc.gradient == "corrected":
             grad_p = jnp.einsum("iab,ib->ia", corrective_matrix(ps, w_g, n0_g), grad_p)
-        du = jnp.where(fluid[:, None], -(dt / rho) * grad_p, 0.0)
+        moving = fluid & live(state)
+        du = jnp.where(moving[:, None], -(dt / rho) * grad_p, 0.0)
         position = prob.r_star + dt * du
         velocity = prob.u_star + du
         new = ParticleState(position=position, velocity=velocity, pressure=p, time=state.time + dt,
-                            step=state.step + 1)
-        outside = jnp.any((position < lower) | (position > upper), axis=1) & fluid
+                            step=state.step + 1, active=state.active)
+        outside = jnp.any((position < lower) | (position > upper), axis=1) & moving
         bad = outside | ~jnp.all(jnp.isfinite(position), axis=1) | ~jnp.isfinite(p)
         worst = jnp.argmax(bad)
         diag = StepDiagnostics(
             time=new.time, ppe_iterations=info.iterations, ppe_residual=info.residual,
-            ppe_converged=info.converged, n_surface=jnp.sum(prob.surface & fluid),
-            max_speed=jnp.sqrt(jnp.max(jnp.sum(jnp.where(fluid[:, None], velocity**2, 0.0), axis=1))),
+            ppe_converged=info.converged, n_surface=jnp.sum(prob.surface & moving),
+            max_speed=jnp.sqrt(jnp.max(jnp.sum(jnp.where(moving[:, None], velocity**2, 0.0), axis=1))),
             escaped=jnp.sum(outside), finite=jnp.all(jnp.isfinite(position)) & jnp.all(jnp.isfinite(p)),
             overflow=nbrs.did_buffer_overflow != 0, worst=worst, worst_position=position[worst],
-            probes=probes.evaluate(position, p, kind, params.gravity, rho),
+            probes=probes.evaluate(position, p, jnp.where(live(state), kind, DUMMY), params.gravity, rho),
+            converted=jnp.asarray(0), out_of_slots=jnp.asarray(False),
         )
         return new, diag
 
@@ -200,17 +261,37 @@ def make_stages(model: Model) -> tuple[Callable, Callable]:
 
 
 def make_step(model: Model) -> Callable:
-    """One step (state, nbrs, params) -> (state, nbrs, diagnostics): predict, neighbour update at r*, project."""
+    """One step (state, nbrs, params) -> (state, nbrs, diagnostics): predict, neighbour update at r*, project.
+
+    A multiresolution model changes the resolution of the fluid particles that crossed the border right after
+    the predictor (at r*, `multires.convert`), then rebuilds its border map there.
+    """
     predict, project = make_stages(model)
     search = model.search
 
     def step(state: ParticleState, nbrs, params: Params):
         pred = predict(state, nbrs, params)
-        nbrs = search.update(jax.lax.stop_gradient(pred.r_star), nbrs)  # the table is a constant of derivatives
+        if model.multires:
+            pred, state, count, short = _convert(model, pred, state)
+            nbrs = search.update(jax.lax.stop_gradient(pred.r_star), nbrs, state.active)
+        else:
+            nbrs = search.update(jax.lax.stop_gradient(pred.r_star), nbrs)  # a constant of derivatives
         new, diag = project(state, pred, nbrs, params)
+        if model.multires:
+            diag = dataclasses.replace(diag, converted=count, out_of_slots=short)
         return new, nbrs, diag
 
     return step
+
+
+def _convert(model: Model, pred: Prediction, state: ParticleState):
+    """Resolution changes at r* (see `multires.convert`): prediction and state with the new particles."""
+    fluid_slot = model.kind == FLUID
+    c = multires.convert(model.search, fluid_slot, pred.r_star, pred.u_star, state.pressure, pred.n_t,
+                         state.active, model.park, model.cfg.multires.max_conversions)
+    pred = Prediction(u_star=c.velocity, r_star=c.position, n_t=c.pnd)
+    state = dataclasses.replace(state, pressure=c.pressure, active=c.active)
+    return pred, state, 4 * (c.merged + c.split), c.out_of_slots
 
 
 def make_batched_step(model: Model) -> Callable:

@@ -1,0 +1,40 @@
+# Lobovsky et al. (2014) dam break, H = 300 mm, with two resolutions (issue 5): fine (5 mm) within 0.4 m of the
+# impact wall, where the sensors are, and coarse (10 mm) elsewhere, the water column included.
+case: dam_break_lobovsky_multires  # case name (output folder default: out/dam_break_lobovsky_multires)
+particle_spacing: 0.005        # l0 of the fine subdomain, m (coarse: 2 l0)
+precision: float64             # float64 | float32
+reference_height: 0.3          # H: initial column height, m (Cp = p/(rho g H), tau = t sqrt(g/H))
+fluid:
+  density: 997.0               # kg/m^3 (fresh water, as in the experiment)
+  viscosity: 0.89e-6           # kinematic viscosity, m^2/s
+  gravity: 9.81                # m/s^2, acting in -y
+  blocks:                      # fluid rectangles [x0, y0, x1, y1], m: the 0.6 x 0.3 m column at the left wall
+    - [0.0, 0.0, 0.6, 0.3]
+tank:
+  length: 1.61                 # inner length, m
+  height: 0.6                  # wall height, m (nothing spills over)
+  wall_layers: 1               # wall particles (pressure solved)
+  dummy_layers: 2              # dummy particles behind them (PND only)
+time:
+  dt: 2.5e-4                   # time step, s (PolyMPS uses the same)
+  end: 1.0                     # simulated time, s (tau = 5.7)
+  output_every: 0.01           # s between snapshots
+pressure:
+  source: P-PND-DF             # O-PND | P-PND | O-PND-DF | P-PND-DF (report Eqs. 1-4)
+  c_s: 2.0                     # propagation speed of P-PND / P-PND-DF, m/s
+  gamma: 0.01                  # relaxation coefficient of O-PND / O-PND-DF
+  gradient: corrected          # minimum-pressure gradient with a corrective matrix | minimum | plain
+  tolerance: 1.0e-6            # PCG relative residual
+  preconditioner: multigrid    # multigrid (cell-aggregation V-cycle) | jacobi, here for GMRES
+multires:
+  enabled: true
+  fine_region: [1.21, -.inf, .inf, .inf]   # fine where x > 1.21 m (a half-plane), coarse elsewhere
+  spare: 1.0                   # spare fluid slots per resolution (the fine side starts dry and fills)
+  max_conversions: 64          # resolution changes of each kind per step at most
+  restart: 10                  # GMRES restart length
+probes:
+  pressure:                    # Lobovsky's sensors on the far wall x = 1.61 m; P1 has experimental data
+    - {name: P1, position: [1.61, 0.003], reference: lobovsky2014_H300_sensor1.csv}
+    - {name: P2, position: [1.61, 0.015]}
+    - {name: P3, position: [1.61, 0.03]}
+    - {name: P4, position: [1.61, 0.08]}

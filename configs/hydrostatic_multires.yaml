@@ -1,0 +1,30 @@
+# Still water across a resolution border: fine (1 cm) on the left, coarse (2 cm) on the right.
+# Bottom pressure on both sides must approach rho g H and stay there (issue 5, time-domain check).
+case: hydrostatic_multires
+particle_spacing: 0.01         # l0 of the fine subdomain, m (coarse: 2 l0)
+precision: float64
+reference_height: 0.5          # H: water depth, m
+fluid:
+  blocks:                      # fluid rectangles [x0, y0, x1, y1], m
+    - [0.0, 0.0, 0.6, 0.5]
+tank:
+  length: 0.6                  # inner length, m (a multiple of the coarse spacing)
+  height: 0.6                  # wall height, m
+time:
+  dt: 5.0e-4                   # time step, s
+  end: 10.0                    # simulated time, s
+  output_every: 0.1            # s between snapshots
+pressure:
+  source: P-PND-DF             # O-PND | P-PND | O-PND-DF | P-PND-DF (report Eqs. 1-4)
+  c_s: 2.0                     # propagation speed of P-PND / P-PND-DF, m/s
+multires:
+  enabled: true
+  fine_region: [-.inf, -.inf, 0.3, .inf]   # fine where x < 0.3 m (a half-plane), coarse elsewhere
+  restart: 30                  # GMRES restart length
+probes:
+  pressure:                    # sensors: [x, y] on a wall surface
+    - {name: bottom_fine, position: [0.15, 0.0]}
+    - {name: bottom_coarse, position: [0.45, 0.0]}
+  water_level:
+    - {name: level_fine, x: 0.155}
+    - {name: level_coarse, x: 0.455}

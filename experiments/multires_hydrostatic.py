@@ -1,0 +1,93 @@
+"""Still water across a resolution border for 10 s (issue 5, time-domain check): bottom pressure on both sides,
+stability, fluid volume and resolution changes.
+
+    python experiments/multires_hydrostatic.py --out DIR [--end 10] [--set KEY=VALUE ...]
+
+Runs configs/hydrostatic_multires.yaml (0.6 m x 0.5 m of water, fine 1 cm for x < 0.3 m, coarse 2 cm beyond)
+into DIR/run/result.h5. Bottom pressure: each wall probe averaged over the second half of the run, over rho g H.
+Fluid volume: sum of (each particle's l0)^2 over the fluid particles of every snapshot. Writes
+DIR/multires_hydrostatic.json and DIR/multires_hydrostatic.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from mpsjax.config import load_config
+from mpsjax.simulate import SimulationError, run
+
+ROOT = Path(__file__).resolve().parents[1]
+DEPTH = 0.5
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--end", type=float, default=10.0)
+    ap.add_argument("--set", action="append", default=[])
+    args = ap.parse_args(argv)
+    cfg = load_config(ROOT / "configs" / "hydrostatic_multires.yaml", [f"time.end={args.end}"] + args.set)
+    error = None
+    try:
+        res = run(cfg, args.out / "run")
+        d, wall = res.diagnostics, res.wall_time
+    except SimulationError as exc:
+        error, res = str(exc), None
+    with h5py.File(args.out / "run" / "result.h5") as f:
+        t = f["probes/bottom_fine/time"][:]
+        bottom = {k: f[f"probes/{k}/value"][:] for k in ("bottom_fine", "bottom_coarse")}
+        levels = {k: f[f"probes/{k}/value"][:] for k in ("level_fine", "level_coarse")}
+        vol, times = [], []
+        for name in sorted(f["snapshots"]):
+            g = f["snapshots"][name]
+            fluid = g["kind"][:] == 0
+            vol.append(float(np.sum(g["spacing"][:][fluid] ** 2)))
+            times.append(float(g.attrs["time"]))
+        ms = f["diagnostics/max_speed"][:]
+    rgh = cfg.fluid.density * cfg.fluid.gravity * DEPTH
+    late = t >= t[-1] / 2
+    out = {"end": float(t[-1]), "completed": error is None, "error": error,
+           **{f"{k}_over_rho_g_H": float(v[late].mean() / rgh) for k, v in bottom.items()},
+           **{f"{k}_std_over_mean": float(v[late].std() / v[late].mean()) for k, v in bottom.items()},
+           **{f"{k}_over_H": float(v[late].mean() / DEPTH) for k, v in levels.items()},
+           "max_speed": float(ms.max()), "max_speed_late": float(ms[late].max()),
+           "volume_change": float(vol[-1] / vol[0] - 1), "volume_max_change": float(np.max(np.abs(
+               np.array(vol) / vol[0] - 1)))}
+    if res is not None:
+        out.update(converted=int(d["converted"].sum()), wall_s=wall, n_slots=res.model.n_particles,
+                   ppe_iterations_mean=float(d["ppe_iterations"].mean()))
+    (args.out / "multires_hydrostatic.json").write_text(json.dumps(out, indent=2))
+    plot(t, bottom, rgh, times, vol, args.out / "multires_hydrostatic.png")
+    json.dump(out, sys.stdout, indent=2)
+    print()
+    return out
+
+
+def plot(t, bottom, rgh, times, vol, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(2, 1, figsize=(9, 6), sharex=True, constrained_layout=True)
+    for k, v in bottom.items():
+        a.plot(t, v / rgh, lw=0.6, label=k.replace("_", " "))
+    a.axhline(1.0, color="k", lw=0.5)
+    a.set_ylim(0.8, 1.2)
+    a.set_ylabel("bottom pressure / rho g H")
+    a.legend(fontsize=8)
+    b.plot(times, np.array(vol) / vol[0] - 1, ".-")
+    b.set_ylabel("fluid volume change")
+    b.set_xlabel("t (s)")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,158 @@
+"""Time per step of multiresolution models against single-resolution ones (report Fig. 8, issue 5 stage 4).
+
+A tank 120 m long and 10 m high filled to 8 m, at rest. Setups: all coarse (2 l0), all fine (l0), and fine on the
+left 25 / 50 / 75 % of the tank (coarse elsewhere, border map + GMRES). Mean wall time per step over `--steps`
+steps after a warm-up step (compilation), from rest as in the report. Then all fine (CG) against 75 % coarse for
+several sizes. Same solver settings for all (multigrid preconditioner, tolerance 1e-6); the multiresolution
+models carry 2 % spare slots (`multires.spare`), since nothing crosses the border here. Writes
+DIR/multires_perf.json and DIR/multires_perf.png.
+
+    python experiments/multires_perf.py --out DIR [--l0 0.0333333] [--sizes 0.1,0.0666667] [--steps 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from datetime import date
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+from mpsjax.config import load_config  # noqa: E402
+from mpsjax.model import build_model  # noqa: E402
+from mpsjax.simulate import allocate_neighbors  # noqa: E402
+from mpsjax.step import make_step  # noqa: E402
+
+LENGTH, HEIGHT, DEPTH = 120.0, 10.0, 8.0
+
+
+def _config(l0: float, fine_fraction: float | None, dt: float):
+    """fine_fraction None: single resolution at l0; otherwise fine where x < fraction * LENGTH."""
+    over = [f"particle_spacing={l0}", f"tank.length={LENGTH}", f"tank.height={HEIGHT}",
+            f"fluid.blocks=[[0.0, 0.0, {LENGTH}, {DEPTH}]]", "probes.pressure=[]", f"time.dt={dt}",
+            "time.end=1.0", f"reference_height={DEPTH}"]
+    if fine_fraction is not None:
+        # still water: nothing crosses the border in 20 steps, so few spare slots (they cost like particles)
+        over += ["multires.enabled=true", f"multires.fine_region=[-.inf, -.inf, {fine_fraction * LENGTH}, .inf]",
+                 "multires.spare=0.02"]
+    return load_config(None, over)
+
+
+def _snap(l0: float) -> float:
+    """The nearest spacing whose double divides the tank (the lattices must tile it at both resolutions)."""
+    k = round(LENGTH / (2 * l0))
+    while (HEIGHT * k / LENGTH) != round(HEIGHT * k / LENGTH) or (DEPTH * k / LENGTH) != round(DEPTH * k / LENGTH):
+        k += 1
+    return LENGTH / (2 * k)
+
+
+def time_steps(cfg, steps: int) -> dict:
+    """Mean seconds per step over `steps` steps after one warm-up (compile) step."""
+    model, state, params = build_model(cfg)
+    t0 = time.perf_counter()
+    nbrs = allocate_neighbors(model, state)
+    step = jax.jit(make_step(model))
+    state, nbrs, d = step(state, nbrs, params)
+    jax.block_until_ready(state.position)
+    warm = time.perf_counter() - t0
+    times, its = [], []
+    for _ in range(steps):
+        t = time.perf_counter()
+        state, nbrs, d = step(state, nbrs, params)
+        jax.block_until_ready(state.position)
+        times.append(time.perf_counter() - t)
+        its.append(int(d.ppe_iterations))
+    return {"n_particles": model.n_particles, "n_fluid": model.n_fluid, "step_s": float(np.mean(times)),
+            "step_s_min": float(np.min(times)), "ppe_iterations": float(np.mean(its)),
+            "overflow": bool(nbrs.did_buffer_overflow), "warmup_s": warm}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--l0", type=float, default=1 / 30, help="fine spacing of the Fig. 8a setups, m")
+    ap.add_argument("--sizes", default="0.1,0.0666667",
+                    help="fine spacings of the size sweep (the Fig. 8a pair is added), m")
+    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--dt", type=float, default=1e-3)
+    ap.add_argument("--setups", default="", help="comma-separated subset of the Fig. 8a setups (default all)")
+    ap.add_argument("--replot", action="store_true", help="only redraw DIR/multires_perf.png from its JSON")
+    args = ap.parse_args(argv)
+    if args.replot:
+        result = json.loads((args.out / "multires_perf.json").read_text())
+        plot(result, args.out / "multires_perf.png")
+        return result
+    args.out.mkdir(parents=True, exist_ok=True)
+    l0 = _snap(args.l0)
+    setups = {"all_coarse": (2 * l0, None), "all_fine": (l0, None), "fine_25pct": (l0, 0.25),
+              "fine_50pct": (l0, 0.5), "fine_75pct": (l0, 0.75)}
+    if args.setups:
+        setups = {k: v for k, v in setups.items() if k in args.setups.split(",")}
+    result = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+              "cpu_count": __import__("os").cpu_count(), "date": date.today().isoformat(),
+              "backend": jax.default_backend(), "steps": args.steps, "dt": args.dt, "l0_fine": l0, "setups": {}}
+    for name, (spacing, frac) in setups.items():
+        r = time_steps(_config(spacing, frac, args.dt), args.steps)
+        result["setups"][name] = r
+        print(name, json.dumps(r), flush=True)
+        (args.out / "multires_perf.json").write_text(json.dumps(result, indent=2))  # kept if stopped early
+    sweep = []
+    for s in [_snap(float(v)) for v in args.sizes.split(",") if v]:
+        fine = time_steps(_config(s, None, args.dt), args.steps)
+        multi = time_steps(_config(s, 0.25, args.dt), args.steps)
+        sweep.append({"l0": s, "all_fine": fine, "coarse_75pct": multi, "speedup": fine["step_s"] / multi["step_s"]})
+        print("size", s, json.dumps(sweep[-1]), flush=True)
+    result["size_sweep"] = sweep
+    su = result["setups"]
+    if "all_fine" in su and "fine_25pct" in su:
+        result["n_fine_equivalent"] = su["all_fine"]["n_particles"]
+        result["speedup_75pct_coarse"] = su["all_fine"]["step_s"] / su["fine_25pct"]["step_s"]
+    (args.out / "multires_perf.json").write_text(json.dumps(result, indent=2))
+    plot(result, args.out / "multires_perf.png")
+    json.dump({k: v for k, v in result.items() if k not in ("setups", "size_sweep")}, sys.stdout, indent=2)
+    print()
+    return result
+
+
+def plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    su = result["setups"]
+    names = [n for n in ("all_coarse", "fine_25pct", "fine_50pct", "fine_75pct", "all_fine") if n in su]
+    labels = {"all_coarse": "coarse", "fine_25pct": "25% fine", "fine_50pct": "50% fine", "fine_75pct": "75% fine",
+              "all_fine": "fine"}
+    a.bar(range(len(names)), [su[n]["step_s"] for n in names], color="C0")
+    a.set_xticks(range(len(names)), [labels[n] for n in names])
+    for i, n in enumerate(names):
+        a.text(i, su[n]["step_s"], f"{su[n]['n_particles'] / 1e3:.0f}k", ha="center", va="bottom", fontsize=8)
+    a.set_ylabel("wall time per step (s)")
+    a.set_title(f"120 m x 10 m tank, fine l0 = {result['l0_fine']:.4f} m ({result['date']})", fontsize=9)
+    sw = list(result["size_sweep"])
+    if "all_fine" in su and "fine_25pct" in su:  # the Fig. 8a pair is the largest size
+        sw.append({"all_fine": su["all_fine"], "coarse_75pct": su["fine_25pct"]})
+    sw.sort(key=lambda s: s["all_fine"]["n_particles"])
+    if sw:
+        n = [s["all_fine"]["n_particles"] for s in sw]
+        b.loglog(n, [s["all_fine"]["step_s"] for s in sw], "o-", label="all fine, single resolution (CG)")
+        b.loglog(n, [s["coarse_75pct"]["step_s"] for s in sw], "s-", label="75% coarse, multiresolution (GMRES)")
+        b.set_xlabel("particles of the all-fine model")
+        b.set_ylabel("wall time per step (s)")
+        b.legend(fontsize=8)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

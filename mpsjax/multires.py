@@ -1,0 +1,428 @@
+"""Multiresolution MPS by border mapping (report Part 2): a fine (l0) and a coarse (2 l0) subdomain.
+
+Near the border each particle sees an equivalent distribution of its own resolution, so the original MPS
+operators apply unchanged with its own kernel radius:
+- simplification: a coarse row sees the coarse particles plus the *simplified* fine particles, one per 2x2 block
+  of the fine lattice (the one nearest the block's coarse-lattice node); the other fine particles are invisible;
+- refinement: a fine row sees the fine particles, the coarse particles and *fictitious* particles at the
+  midpoints of the edges of a triangulation of the *reference* particles (the coarse band and the simplified
+  fine particles next to it) that have a coarse end; a fictitious value (pressure, velocity) is the mean of its
+  two reference particles, so it is not an unknown of the PPE, which becomes asymmetric.
+The triangulation is jittable: candidate edges are reference pairs closer than 1.5 l_coarse, and an edge is
+dropped when a shorter candidate edge crosses it (ties broken by particle index). On a lattice this keeps the axis
+edges and one diagonal per cell, which is a triangulation; on a perturbed one it keeps the shorter diagonal.
+The lattices must be aligned: coarse particles sit on fine-lattice nodes (see `geometry.build_multires_tank`).
+Every map is rebuilt at every step from the positions (fixed capacities, an overflow flag, host re-allocation).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpsjax.neighbors import CellGrid, Pairs, _cell_counts, build_pairs, compact_rows, component_sum, gather
+from mpsjax.ppe import PoissonSystem
+
+FINE, COARSE = 0, 1
+EDGE = 1.5  # longest triangulation edge, in coarse spacings (axis edges 1, diagonals 1.41)
+CLOSE = 12  # slots of the close-neighbour list used for the triangulation (8 on a lattice)
+
+
+@dataclass(frozen=True)
+class MappedTable:
+    """The border map and neighbour rows of one step (indices over real particles, then fictitious ones).
+
+    Rows 0..n_fine-1 are fine particles (fine radius), the rest coarse (coarse radius); padding is N + F.
+    """
+
+    idx: jnp.ndarray  # (N, K) neighbour indices over N real + F fictitious particles
+    parents: jnp.ndarray  # (F, 2) reference (coarse) particles of each fictitious particle
+    fictitious: jnp.ndarray  # (F,) bool: slot in use
+    simplified: jnp.ndarray  # (N,) bool: fine particle seen by coarse rows
+    did_buffer_overflow: jnp.ndarray  # bool
+    caps: tuple  # static: (cell_fine, cell_coarse, width_fine, width_coarse, band, fictitious, fict_per_row)
+
+    def set(self, **changes) -> MappedTable:
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def fict_per_row(self) -> int:
+        return self.caps[6]
+
+
+jax.tree_util.register_dataclass(MappedTable, data_fields=["idx", "parents", "fictitious", "simplified",
+                                                           "did_buffer_overflow"], meta_fields=["caps"])
+
+
+def _box_distances(x: jnp.ndarray, lo: jnp.ndarray, hi: jnp.ndarray):
+    """(distance from outside to the box, distance from inside to its boundary); 0 on the other side."""
+    outside = jnp.sqrt(jnp.sum(jnp.maximum(jnp.maximum(lo - x, x - hi), 0.0) ** 2, axis=1))
+    inside = jnp.maximum(jnp.min(jnp.minimum(x - lo, hi - x), axis=1), 0.0)
+    return outside, inside
+
+
+def _orient(ax, ay, bx, by, cx, cy):
+    return (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+
+
+@dataclass(frozen=True)
+class BorderMapping:
+    """Static description of a two-resolution model and the jittable builder of its border map.
+
+    Particles 0..n_fine-1 are fine (spacing l_fine), the rest coarse (2 l_fine); the fine subdomain is the box
+    [lo, hi] (physical coordinates, may extend past the tank for a half-plane). Same interface as
+    `neighbors.NeighborSearch` (allocate / update / rebuild / pairs), except that `update` always rebuilds.
+    """
+
+    origin: np.ndarray  # search-box origin (positions are shifted by it, as in NeighborSearch)
+    box: np.ndarray
+    lo: np.ndarray  # fine box, physical coordinates
+    hi: np.ndarray
+    l_fine: float
+    n_fine: int
+    n_particles: int
+    radius_fine: float  # table radius of fine rows: largest fine operator radius + skin
+    radius_coarse: float
+    band_fine: float  # fine particles closer than this to the coarse side may be simplified
+    band_coarse: float  # coarse particles closer than this to the fine box are reference particles
+    grid_fine: CellGrid
+    grid_coarse: CellGrid
+    capacity_multiplier: float
+    cutoff: float  # largest operator radius (coarse), for callers that read it
+
+    @classmethod
+    def create(cls, lower: np.ndarray, upper: np.ndarray, lo: np.ndarray, hi: np.ndarray, l_fine: float,
+               n_fine: int, n_particles: int, re_max: float, skin: float,
+               capacity_multiplier: float) -> BorderMapping:
+        """`re_max` and `skin` in fine spacings; the coarse rows use twice both."""
+        rf = (re_max + skin) * l_fine
+        rc = 2 * rf
+        margin = rc
+        origin = np.asarray(lower, np.float64) - margin
+        box = np.asarray(upper, np.float64) - origin + margin
+        lc = 2 * l_fine
+        return cls(origin=origin, box=box, lo=np.asarray(lo, np.float64), hi=np.asarray(hi, np.float64),
+                   l_fine=l_fine, n_fine=n_fine, n_particles=n_particles, radius_fine=rf, radius_coarse=rc,
+                   band_fine=rc + lc, band_coarse=rf + lc, grid_fine=CellGrid.over(box, rf),
+                   grid_coarse=CellGrid.over(box, rc), capacity_multiplier=capacity_multiplier,
+                   cutoff=re_max * 2 * l_fine)
+
+    @property
+    def level(self) -> np.ndarray:
+        return np.where(np.arange(self.n_particles) < self.n_fine, FINE, COARSE).astype(np.int8)
+
+    @property
+    def scale(self) -> np.ndarray:
+        """l0 of every particle in units of the fine spacing (1 or 2)."""
+        return np.where(self.level == FINE, 1.0, 2.0)
+
+    # ---- the map -------------------------------------------------------------------------------------------
+
+    def _blocks(self, phys: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray, int]:
+        """Flat index of the 2x2 fine-lattice block (coarse cell) of every position, its node, block count."""
+        lf, lc = self.l_fine, 2 * self.l_fine
+        kmin = np.floor(self.origin / lc).astype(np.int64) - 1
+        shape = tuple(int(s) for s in np.ceil(self.box / lc).astype(np.int64) + 3)
+        k = jnp.floor(phys / lc).astype(jnp.int32) - jnp.asarray(kmin, jnp.int32)
+        k = jnp.clip(k, 0, jnp.asarray(shape, jnp.int32) - 1)
+        block = jnp.ravel_multi_index(tuple(k.T), shape, mode="clip")
+        node = (k + jnp.asarray(kmin, jnp.int32)).astype(phys.dtype) * lc + 1.5 * lf  # upper-right fine cell
+        return block, node, int(np.prod(shape))
+
+    def simplify(self, x: jnp.ndarray, active: jnp.ndarray | None = None) -> jnp.ndarray:
+        """(N,) bool: per 2x2 block of the fine lattice in the band, the fine particle nearest the block node."""
+        phys = x + jnp.asarray(self.origin, x.dtype)
+        _, depth = _box_distances(phys, jnp.asarray(self.lo, x.dtype), jnp.asarray(self.hi, x.dtype))
+        n = x.shape[0]
+        fine = jnp.arange(n) < self.n_fine
+        inside = jnp.all((phys > jnp.asarray(self.lo, x.dtype)) & (phys < jnp.asarray(self.hi, x.dtype)), axis=1)
+        band = fine & inside & (depth < self.band_fine)
+        if active is not None:
+            band = band & active
+        block, node, nb = self._blocks(phys)
+        d2 = jnp.sum((phys - node) ** 2, axis=1)
+        key = jnp.where(band, d2, jnp.inf)
+        best = band & (key <= jax.ops.segment_min(key, block, num_segments=nb)[block])
+        ids = jnp.where(best, jnp.arange(n), n)
+        return best & (jnp.arange(n) == jax.ops.segment_min(ids, block, num_segments=nb)[block])
+
+    def refine(self, x: jnp.ndarray, coarse_idx: jnp.ndarray, simplified: jnp.ndarray, band_cap: int,
+               fict_cap: int, active: jnp.ndarray | None = None):
+        """Fictitious particles from the reference particles: parents (F, 2), in-use mask (F,), overflow flag.
+
+        `coarse_idx` are the coarse rows' neighbour indices (over real particles, padded with N). Edges are
+        found from the coarse rows of the band; a coarse-simplified edge closes the row of the fine lattice
+        between the border and the first coarse row.
+        """
+        n, lc = x.shape[0], 2 * self.l_fine
+        phys = x + jnp.asarray(self.origin, x.dtype)
+        dist, depth = _box_distances(phys, jnp.asarray(self.lo, x.dtype), jnp.asarray(self.hi, x.dtype))
+        coarse = jnp.arange(n) >= self.n_fine
+        band = coarse & (dist < self.band_coarse)
+        if active is not None:
+            band = band & active
+        reference = band | (simplified & (depth < EDGE * lc))
+        (rows,) = jnp.nonzero(band, size=band_cap, fill_value=n)
+        band_over = jnp.sum(band) > band_cap
+        cand = coarse_idx[jnp.clip(rows - self.n_fine, 0, coarse_idx.shape[0] - 1)]  # (B, Kc)
+        cand = jnp.where((rows < n)[:, None], cand, n)
+        xp = jnp.concatenate([x, jnp.zeros((1, x.shape[1]), x.dtype)])
+        ref_p = jnp.concatenate([reference, jnp.zeros(1, bool)])
+        diff = xp[cand] - xp[rows][:, None, :]
+        r = jnp.sqrt(jnp.sum(diff**2, axis=-1))
+        keep = (cand < n) & ref_p[cand] & (r < EDGE * lc)
+        (close,), _ = compact_rows(keep, CLOSE, cand, fill=(n,))  # (B, M)
+        i = rows[:, None]
+        j = close
+        pa, pb = (np.array(v, np.int32) for v in zip(*itertools.combinations(range(CLOSE), 2), strict=True))
+        kk, ll = close[:, pa], close[:, pb]  # (B, P) candidate crossing edges K-L
+        xi, xj, xk, xl = xp[rows], xp[j], xp[kk], xp[ll]
+        len_ij = jnp.sqrt(jnp.sum((xj - xi[:, None]) ** 2, axis=-1))  # (B, M)
+        len_kl = jnp.sqrt(jnp.sum((xl - xk) ** 2, axis=-1))  # (B, P)
+        ok_kl = (kk < n) & (ll < n) & (len_kl < EDGE * lc)
+
+        def c(a, axis):
+            return a[..., axis]
+
+        # orientation tests for every (edge, crossing candidate): (B, M, P)
+        ix, iy = c(xi, 0)[:, None, None], c(xi, 1)[:, None, None]
+        jx, jy = c(xj, 0)[:, :, None], c(xj, 1)[:, :, None]
+        kx, ky = c(xk, 0)[:, None, :], c(xk, 1)[:, None, :]
+        lx, ly = c(xl, 0)[:, None, :], c(xl, 1)[:, None, :]
+        eps = 1e-9 * lc**2  # collinear points must not count as crossing, whatever the rounding (FMA under jit)
+
+        def apart(a, b):
+            return ((a > eps) & (b < -eps)) | ((a < -eps) & (b > eps))
+
+        cross = (apart(_orient(ix, iy, jx, jy, kx, ky), _orient(ix, iy, jx, jy, lx, ly))
+                 & apart(_orient(kx, ky, lx, ly, ix, iy), _orient(kx, ky, lx, ly, jx, jy)))
+        lij, lkl = len_ij[:, :, None], len_kl[:, None, :]
+        tie = jnp.abs(lkl - lij) <= 1e-9 * lc
+        lo_ij, hi_ij = jnp.minimum(i, j)[:, :, None], jnp.maximum(i, j)[:, :, None]
+        lo_kl, hi_kl = jnp.minimum(kk, ll)[:, None, :], jnp.maximum(kk, ll)[:, None, :]
+        first = (lo_kl < lo_ij) | ((lo_kl == lo_ij) & (hi_kl < hi_ij))
+        shorter = (lkl < lij - 1e-9 * lc) | (tie & first)
+        dropped = jnp.any(cross & shorter & ok_kl[:, None, :], axis=2)
+        mid = 0.5 * (xi[:, None, :] + xj) + jnp.asarray(self.origin, x.dtype)
+        outside = jnp.any((mid < jnp.asarray(self.lo, x.dtype)) | (mid > jnp.asarray(self.hi, x.dtype)), axis=-1)
+        once = (j > i) | (j < self.n_fine)  # a coarse-coarse edge from its lower index, a coarse-fine one always
+        edge = (j < n) & once & (i < n) & outside & ~dropped
+        flat = edge.ravel()
+        (slot,) = jnp.nonzero(flat, size=fict_cap, fill_value=flat.shape[0])
+        used = slot < flat.shape[0]
+        s = jnp.minimum(slot, flat.shape[0] - 1)
+        parents = jnp.stack([jnp.broadcast_to(i, j.shape).ravel()[s], j.ravel()[s]], axis=1)
+        parents = jnp.where(used[:, None], parents, 0)
+        return parents, used, band_over | (jnp.sum(flat) > fict_cap)
+
+    def _map(self, x: jnp.ndarray, caps: tuple, active: jnp.ndarray | None = None):
+        cell_f, cell_c, width_f, width_c, band_cap, fict_cap, fict_row = caps
+        n, nf = x.shape[0], self.n_fine
+        act = jnp.ones(n, bool) if active is None else active
+        simplified = self.simplify(x, act)
+        coarse = (jnp.arange(n) >= nf) & act
+        idx_c, over_c = build_pairs(self.grid_coarse, x[nf:], x, self.radius_coarse, cell_c, width_c,
+                                    eligible=coarse | simplified, self_index=jnp.arange(nf, n, dtype=jnp.int32),
+                                    query_mask=act[nf:])
+        parents, used, over_r = self.refine(x, idx_c, simplified, band_cap, fict_cap, act)
+        fpos = 0.5 * (x[parents[:, 0]] + x[parents[:, 1]])
+        points = jnp.concatenate([x, fpos])
+        eligible = jnp.concatenate([act, used])
+        idx_f, over_f = build_pairs(self.grid_fine, x[:nf], points, self.radius_fine, cell_f, width_f,
+                                    eligible=eligible, self_index=jnp.arange(nf, dtype=jnp.int32),
+                                    query_mask=act[:nf])
+        m = n + fict_cap
+        width = max(width_f, width_c)
+        idx_f = jnp.pad(idx_f, ((0, 0), (0, width - width_f)), constant_values=m)
+        idx_c = jnp.where(idx_c >= n, m, idx_c)
+        idx_c = jnp.pad(idx_c, ((0, 0), (0, width - width_c)), constant_values=m)
+        idx = jnp.concatenate([idx_f, idx_c])
+        per_row = jnp.max(jnp.sum((idx >= n) & (idx < m), axis=1))
+        over = over_c | over_r | over_f | (per_row > fict_row)
+        return MappedTable(idx=idx, parents=parents, fictitious=used, simplified=simplified,
+                           did_buffer_overflow=over, caps=caps), per_row
+
+    # ---- NeighborSearch interface -------------------------------------------------------------------------
+
+    def allocate(self, position: jnp.ndarray, extra_capacity: int = 0,
+                 active: jnp.ndarray | None = None) -> MappedTable:
+        """Size every capacity from the map at `position` (host side), with capacity_multiplier and extra slots.
+
+        Capacities of the band and the cells also cover the region near the border filled at both resolutions
+        (the spare slots of a model with conversions fill it as fluid crosses)."""
+        x = position - jnp.asarray(self.origin, position.dtype)
+        mult, extra = self.capacity_multiplier, max(0, extra_capacity)
+        act = np.ones(len(x), bool) if active is None else np.asarray(active)
+        xn = np.asarray(x)
+        seen_by_coarse = np.asarray((jnp.arange(len(xn)) >= self.n_fine) | self.simplify(x, jnp.asarray(act)))
+        cell_f = int(np.ceil(_cell_counts(self.grid_fine, xn[act]) * mult)) + extra
+        cell_c = int(np.ceil(_cell_counts(self.grid_coarse, xn[seen_by_coarse & act]) * mult)) + extra
+        phys = np.asarray(position)
+        out = np.sqrt(np.sum(np.maximum(np.maximum(self.lo - phys, phys - self.hi), 0.0) ** 2, axis=1))
+        lc = 2 * self.l_fine  # coarse lattice sites of the search region in the band: fluid may fill any of them
+        axes = [np.arange(o + self.radius_coarse, o + b - self.radius_coarse, lc) for o, b in zip(
+            self.origin, self.box, strict=True)]
+        sites = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
+        d_site = np.sqrt(np.sum(np.maximum(np.maximum(self.lo - sites, sites - self.hi), 0.0) ** 2, axis=1))
+        n_band = max(int(np.sum((np.arange(len(phys)) >= self.n_fine) & (out < self.band_coarse) & act)),
+                     int(np.sum((d_site > 0) & (d_site < self.band_coarse))))
+        band = max(8, int(np.ceil(n_band * mult)) + extra)
+        fict = 4 * band
+        probe_caps = (cell_f, cell_c, cell_f * 9, cell_c * 9, band, fict, fict)
+        probe, _ = self._map(x, probe_caps, jnp.asarray(act))
+        m = x.shape[0] + fict
+        filled = np.asarray(probe.idx < m)
+        nf = self.n_fine
+        dens_f = int(filled[:nf].sum(axis=1).max()) if nf else 1
+        dens_c = int(filled[nf:].sum(axis=1).max()) if nf < len(filled) else 1
+        fict_row = int(np.asarray((probe.idx >= x.shape[0]) & (probe.idx < m)).sum(axis=1).max())
+        caps = (cell_f, cell_c, int(dens_f * mult) + extra, int(dens_c * mult) + extra, band, fict,
+                max(1, int(fict_row * mult) + extra))
+        table, _ = self._map(x, caps, jnp.asarray(act))
+        return table
+
+    def update(self, position: jnp.ndarray, table: MappedTable, active: jnp.ndarray | None = None) -> MappedTable:
+        """Rebuild the map at `position` (every step: the map follows the particles), keeping the capacities."""
+        x = position - jnp.asarray(self.origin, position.dtype)
+        new, _ = self._map(x, table.caps, active)
+        return new.set(did_buffer_overflow=new.did_buffer_overflow | table.did_buffer_overflow)
+
+    def rebuild(self, position: jnp.ndarray, table: MappedTable) -> MappedTable:
+        return self.update(position, table)
+
+    def update_batch(self, position, table, active):
+        raise NotImplementedError("multires: batched sweeps over a multiresolution model are not supported yet")
+
+    def pairs(self, position: jnp.ndarray, table: MappedTable) -> Pairs:
+        """Pair geometry over real and fictitious neighbours (fictitious at the midpoint of their parents)."""
+        fpos = 0.5 * (position[table.parents[:, 0]] + position[table.parents[:, 1]])
+        points = jnp.concatenate([position, fpos])
+        m = points.shape[0]
+        valid = table.idx < m
+        xij = jnp.stack([gather(points[:, a], table.idx) for a in range(position.shape[1])])
+        xij = xij - position.T[:, :, None]
+        r = jnp.where(valid, jnp.sqrt(component_sum(xij * xij)), jnp.inf)
+        return Pairs(idx=table.idx, valid=valid, xij=xij, r=r, parents=table.parents)
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Conversion:
+    """Particles after the resolution changes of one step, and what happened."""
+
+    position: jnp.ndarray
+    velocity: jnp.ndarray
+    pressure: jnp.ndarray
+    pnd: jnp.ndarray | None  # n^t, carried to the new particles (PND / n0 is the same on both lattices)
+    active: jnp.ndarray
+    merged: jnp.ndarray  # coarse particles made of 4 fine ones
+    split: jnp.ndarray  # coarse particles split into 4 fine ones
+    out_of_slots: jnp.ndarray  # bool: a conversion waited for lack of spare slots (raise multires.spare)
+
+
+def convert(mapping: BorderMapping, fluid_slot: np.ndarray, position: jnp.ndarray, velocity: jnp.ndarray,
+            pressure: jnp.ndarray, pnd: jnp.ndarray | None, active: jnp.ndarray, park: np.ndarray,
+            max_per_step: int) -> Conversion:
+    """Resolution changes of fluid particles that crossed the border by more than l0/2 (hysteresis), jittable.
+
+    Fine -> coarse: four fine particles that left the fine box and lie in one 2x2 block become one coarse particle
+    at their centroid with their mean velocity (mass 4 m_fine = m_coarse and momentum conserved exactly); fewer
+    than four wait, as fine particles, until the block holds four. Coarse -> fine: a coarse particle that entered
+    the fine box becomes four fine ones at +-l0/2 around it with its velocity (mass, momentum and centre of mass
+    conserved). Slots come from the spare (inactive) fluid slots of each resolution; freed slots are parked at
+    `park`. At most `max_per_step` of each kind per step; the rest wait for the next step.
+    """
+    n = position.shape[0]
+    lf = mapping.l_fine
+    dtype = position.dtype
+    lo, hi = jnp.asarray(mapping.lo, dtype), jnp.asarray(mapping.hi, dtype)
+    slot = jnp.arange(n)
+    fine = slot < mapping.n_fine
+    fluid = jnp.asarray(fluid_slot)
+    dist, depth = _box_distances(position, lo, hi)
+    inside = jnp.all((position > lo) & (position < hi), axis=1)
+    hyst = 0.5 * lf
+    x, u, p = position, velocity, pressure
+    nt = pnd if pnd is not None else jnp.zeros(n, dtype)
+    g = max_per_step
+    # ---- fine -> coarse: groups of four in one block
+    leave = active & fine & fluid & ~inside & (dist > hyst)
+    block, _, nb = mapping._blocks(x)
+    key = jnp.where(leave, block, nb)
+    order = jnp.argsort(key)
+    sk = key[order]
+    first = jnp.searchsorted(sk, sk, side="left")
+    rank = jnp.arange(n) - first
+    count = jnp.searchsorted(sk, sk, side="right") - first
+    leader = (sk < nb) & (count >= 4) & (rank == 0)
+    gid = (jnp.cumsum(leader) - 1)[first]
+    free_c = ~active & ~fine & fluid
+    (cslot,) = jnp.nonzero(free_c, size=g, fill_value=n)
+    ok_g = (jnp.arange(g) < jnp.sum(leader)) & (cslot < n)
+    member = (sk < nb) & (count >= 4) & (rank < 4) & (gid < g)
+    member = member & ok_g[jnp.clip(gid, 0, g - 1)]
+    seg = jnp.where(member, gid, g)
+
+    def mean4(v):
+        return jax.ops.segment_sum(v[order], seg, num_segments=g + 1)[:g] / 4.0
+
+    gx, gu, gp, gn = mean4(x), mean4(u), mean4(p), mean4(nt)
+    gone = jnp.zeros(n, bool).at[order].set(member)
+    target = jnp.where(ok_g, cslot, n)
+    # ---- coarse -> fine: one into four
+    enter = active & ~fine & fluid & inside & (depth > hyst)
+    (src,) = jnp.nonzero(enter, size=g, fill_value=n)
+    free_f = ~active & fine & fluid
+    (fslot,) = jnp.nonzero(free_f, size=4 * g, fill_value=n)
+    n_split = jnp.minimum(jnp.sum(enter), jnp.sum(free_f) // 4)
+    ok_s = (jnp.arange(g) < n_split) & (src < n)
+    offsets = 0.5 * lf * jnp.asarray([[-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]], dtype)
+    srcc = jnp.clip(src, 0, n - 1)
+    cx = (x[srcc][:, None, :] + offsets[None]).reshape(-1, x.shape[1])
+    child = jnp.where(jnp.repeat(ok_s, 4), fslot, n)
+    split_src = jnp.zeros(n, bool).at[jnp.where(ok_s, src, n)].set(True, mode="drop")
+    # ---- apply: deactivate the sources, activate the targets
+    off = gone | split_src
+    parkv = jnp.asarray(park, dtype)
+    x = jnp.where(off[:, None], parkv, x)
+    u = jnp.where(off[:, None], 0.0, u)
+    p = jnp.where(off, 0.0, p)
+    act = active & ~off
+    x = x.at[target].set(gx, mode="drop").at[child].set(cx, mode="drop")
+    u = u.at[target].set(gu, mode="drop").at[child].set(jnp.repeat(velocity[srcc], 4, axis=0), mode="drop")
+    p = p.at[target].set(gp, mode="drop").at[child].set(jnp.repeat(pressure[srcc], 4), mode="drop")
+    nt = nt.at[target].set(gn, mode="drop").at[child].set(jnp.repeat(nt[srcc], 4), mode="drop")
+    act = act.at[target].set(True, mode="drop").at[child].set(True, mode="drop")
+    short = (jnp.sum(leader) > jnp.sum(free_c)) | (jnp.sum(enter) > jnp.sum(free_f) // 4)
+    return Conversion(position=x, velocity=u, pressure=p, pnd=nt if pnd is not None else None, active=act,
+                      merged=jnp.sum(ok_g), split=jnp.sum(ok_s), out_of_slots=short)
+
+
+def assemble(pairs: Pairs, w_lap: jnp.ndarray, coef: jnp.ndarray, unknown: jnp.ndarray, counts: jnp.ndarray,
+             shift: jnp.ndarray, fict_per_row: int) -> PoissonSystem:
+    """The asymmetric multiresolution K over the real unknowns (report Part 2, "Pressure calculation").
+
+    A fictitious neighbour f of row i enters as  coef_i w_if (P_f - P_i)  with P_f = (P_a + P_b)/2, so its entry
+    goes half to each parent's column (the second half into extra slots packed per row); `counts` marks the
+    neighbours that enter the diagonal, as in `ppe.assemble`.
+    """
+    n = unknown.shape[0]
+    idx = pairs.idx
+    fict = (idx >= n) & pairs.valid
+    f = jnp.clip(idx - n, 0, pairs.parents.shape[0] - 1)
+    pa = jnp.where(fict, pairs.parents[f, 0], jnp.minimum(idx, n))
+    pb = jnp.where(fict, pairs.parents[f, 1], n)
+    a_w = coef[:, None] * w_lap
+    unk_p = jnp.concatenate([unknown, jnp.zeros(1, bool)])
+    half = jnp.where(fict, 0.5, 1.0)
+    off_a = jnp.where(unknown[:, None] & unk_p[pa], half * a_w, 0.0)
+    off_b = jnp.where(unknown[:, None] & unk_p[pb] & fict, 0.5 * a_w, 0.0)
+    (col_b, val_b), _ = compact_rows(fict, fict_per_row, pb, off_b, fill=(n, 0.0))
+    diag = jnp.where(unknown, jnp.sum(jnp.where(counts, a_w, 0.0), axis=1) + shift, 1.0)
+    return PoissonSystem(idx=jnp.concatenate([pa, col_b], axis=1), offdiag=jnp.concatenate([off_a, val_b], axis=1),
+                         diag=diag, unknown=unknown)

@@ -1,0 +1,221 @@
+"""Multiresolution border mapping (issue 5): border PND, triangulation, asymmetric PPE, GMRES, config errors."""
+
+import importlib.util
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpsjax import ppe
+from mpsjax.config import ConfigError, load_config
+from mpsjax.geometry import two_resolution_block
+from mpsjax.kernel import lattice_constants, weight
+from mpsjax.multires import BorderMapping
+from mpsjax.operators import number_density
+
+ROOT = Path(__file__).resolve().parents[1]
+L0 = 0.01
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _block(perturb=0.0, seed=0, length=0.4, height=0.3, border=0.2):
+    pos, nf = two_resolution_block(length, height, border, L0, perturb=perturb, seed=seed)
+    mapping = BorderMapping.create(pos.min(0) - L0, pos.max(0) + L0, lo=np.array([-np.inf, -np.inf]),
+                                   hi=np.array([border, np.inf]), l_fine=L0, n_fine=nf, n_particles=len(pos),
+                                   re_max=3.1, skin=0.0, capacity_multiplier=1.3)
+    return pos, nf, mapping
+
+
+def _pnd(pos, mapping, table):
+    pairs = mapping.pairs(jnp.asarray(pos), table)
+    re = jnp.asarray(2.1 * L0 * mapping.scale)[:, None]
+    return np.asarray(number_density(weight(pairs.r, re))) / lattice_constants(2.1, 1.0).n0
+
+
+def _regions(pos, nf, length=0.4, height=0.3, border=0.2):
+    spacing = np.where(np.arange(len(pos)) < nf, L0, 2 * L0)
+    margin = 2.1 * 2 * L0 + 2 * L0
+    inner = ((pos[:, 0] > margin) & (pos[:, 0] < length - margin) & (pos[:, 1] > margin)
+             & (pos[:, 1] < height - margin))
+    near = inner & (np.abs(pos[:, 0] - border) < 2.6 * spacing)
+    return inner, near
+
+
+def test_border_pnd_equals_n0_on_aligned_lattices_and_the_map_is_what_makes_it_so():
+    pos, nf, mapping = _block()
+    table = mapping.allocate(jnp.asarray(pos))
+    assert not bool(table.did_buffer_overflow)
+    n = _pnd(pos, mapping, table)
+    inner, near = _regions(pos, nf)
+    fine = np.arange(len(pos)) < nf
+    assert (near & fine).sum() > 20 and (near & ~fine).sum() > 10
+    assert np.max(np.abs(n[near] - 1.0)) < 1e-9
+    # without simplification the coarse rows would count every fine particle (spurious compression)
+    d = np.sqrt(((pos[near & ~fine][:, None] - pos[None]) ** 2).sum(-1))
+    plain = np.asarray(weight(jnp.asarray(d), 2.1 * 2 * L0)).sum(1) / lattice_constants(2.1, 1.0).n0
+    assert plain.max() > 1.3
+
+
+def test_border_pnd_on_a_perturbed_lattice_is_within_3_percent_and_no_worse_than_the_interior():
+    pos, nf, mapping = _block(perturb=0.02, seed=3)
+    table = mapping.allocate(jnp.asarray(pos))
+    n = _pnd(pos, mapping, table)
+    inner, near = _regions(pos, nf)
+    border_err = np.max(np.abs(n[near] - 1.0))
+    interior_err = np.max(np.abs(n[inner & ~near] - 1.0))
+    assert border_err < 0.03
+    assert border_err <= 1.1 * interior_err
+
+
+def test_fictitious_particles_fill_the_fine_lattice_nodes_across_the_border_once_under_jit_and_eagerly():
+    pos, nf, mapping = _block()
+    x = jnp.asarray(pos)
+    table = mapping.allocate(x)
+    for t in (mapping.update(x, table), jax.jit(mapping.update)(x, table)):
+        par = np.asarray(t.parents)[np.asarray(t.fictitious)]
+        fpos = 0.5 * (pos[par[:, 0]] + pos[par[:, 1]])
+        assert np.all(fpos[:, 0] > 0.2)  # only on the coarse side
+        node = (fpos - 0.5 * L0) / L0
+        assert np.allclose(node, np.round(node), atol=1e-9)  # on fine-lattice nodes
+        keys = {tuple(k) for k in np.round(node).astype(int).tolist()}
+        assert len(keys) == len(fpos)  # no duplicates (one diagonal per cell)
+        real = {tuple(k) for k in np.round((pos - 0.5 * L0) / L0).astype(int).tolist()}
+        assert not keys & real  # never on top of a real particle
+        # every fine node of the two coarse-side columns next to the border is filled (real or fictitious)
+        for i in (20, 21, 22):
+            for j in range(4, 26):
+                assert (i, j) in keys | real, (i, j)
+
+
+def test_gmres_solves_the_asymmetric_multiresolution_system_like_a_dense_solve():
+    bvp = _load("multires_bvp")
+    model, state, _ = bvp.case(0.1, True, "jacobi")
+    from mpsjax.simulate import allocate_neighbors
+    from mpsjax.step import assemble_pressure, row_constants
+
+    x = state.position
+    table = allocate_neighbors(model, state)
+    pairs = model.search.pairs(x, table)
+    unknown = jnp.asarray(model.kind != 2) & (x[:, 1] < 1.9) & state.active
+    system, _, _ = assemble_pressure(model, row_constants(model), pairs, table, unknown, jnp.asarray(1.0))
+    n = len(model.kind)
+    dense = np.asarray(jax.vmap(system.matvec)(jnp.eye(n))).T
+    assert np.max(np.abs(dense - dense.T)) > 1e-3 * np.max(np.abs(dense))  # really asymmetric
+    f = jnp.asarray(np.where(np.asarray(unknown), np.sin(np.asarray(x[:, 0])), 0.0))
+    p, info = ppe.solve_gmres(system, f, jnp.zeros(n), 1e-10, 30, 5000)
+    assert bool(info.converged) and int(info.iterations) > 0 and int(info.iterations) % 30 == 0
+    np.testing.assert_allclose(np.asarray(p), np.linalg.solve(dense, np.asarray(f)), rtol=1e-7, atol=1e-9)
+
+
+def test_multires_pressure_of_the_fine_half_matches_the_single_resolution_bvp():
+    bvp = _load("multires_bvp")
+    l0 = 0.05
+    single, multi = bvp.solve(l0, False), bvp.solve(l0, True)
+    assert single["converged"] and multi["converged"] and not multi["overflow"]
+    assert multi["n_fluid"] < 0.7 * single["n_fluid"]
+    assert bvp.compare(single, multi, l0)["rel_l2_fine_half"] < 0.02
+
+
+@pytest.mark.parametrize("region, message", [
+    ([-1.0, -1.0, 0.25, 5.0], "multiple of the coarse spacing"),
+    ([-1.0, -1.0, 5.0, 5.0], "not none or all of it"),
+    ([0.3, 0.0, 0.2, 1.0], "x1 > x0"),
+])
+def test_bad_fine_region_is_refused_before_any_compute(region, message):
+    with pytest.raises(ConfigError, match="multires.fine_region") as err:
+        load_config(ROOT / "configs" / "hydrostatic_multires.yaml",
+                    [f"multires.fine_region={region}"])
+    assert message in str(err.value)
+
+
+def _mass_momentum(x, u, active, nf):
+    m = np.where(np.arange(len(x)) < nf, 1.0, 4.0) * np.asarray(active)
+    return m.sum(), (m[:, None] * np.asarray(u)).sum(0), (m[:, None] * np.asarray(x)).sum(0)
+
+
+def test_crossing_particles_change_resolution_conserving_mass_momentum_and_centre_of_mass():
+    from mpsjax.multires import convert
+
+    border, nf, nc = 0.2, 12, 6  # fine slots 0..11, coarse slots 12..17
+    mapping = BorderMapping.create(np.zeros(2) - 0.1, np.ones(2), lo=np.array([-np.inf, -np.inf]),
+                                   hi=np.array([border, np.inf]), l_fine=L0, n_fine=nf, n_particles=nf + nc,
+                                   re_max=3.1, skin=0.0, capacity_multiplier=1.3)
+    park = np.array([-0.5, -0.5])
+    x = np.tile(park, (nf + nc, 1))
+    active = np.zeros(nf + nc, bool)
+    # four fine particles past the border (by more than l0/2) in the block [0.22, 0.24) x [0.10, 0.12)
+    x[:4] = [[0.2251, 0.1049], [0.2352, 0.1052], [0.2249, 0.1151], [0.2348, 0.1148]]
+    # three more past the border in another block: too few to merge, they wait
+    x[4:7] = [[0.2651, 0.1449], [0.2752, 0.1452], [0.2649, 0.1551]]
+    # one fine particle still inside; one coarse particle deep inside the fine box; one coarse outside
+    x[7] = [0.1, 0.1]
+    x[12], x[13] = [0.1512, 0.2013], [0.3, 0.3]
+    active[:8] = True
+    active[12:14] = True
+    rng = np.random.default_rng(1)
+    u = rng.normal(size=x.shape) * active[:, None]
+    p = rng.uniform(1, 2, len(x)) * active
+    before = _mass_momentum(x, u, active, nf)
+    c = jax.jit(lambda *a: convert(mapping, np.ones(nf + nc, bool), *a, park, 8))(
+        jnp.asarray(x), jnp.asarray(u), jnp.asarray(p), None, jnp.asarray(active))
+    act = np.asarray(c.active)
+    assert int(c.merged) == 1 and int(c.split) == 1 and not bool(c.out_of_slots)
+    assert not act[:4].any() and act[4:8].all()  # merged four gone, the three wait, the inner one stays
+    new_coarse = [i for i in range(nf, nf + nc) if act[i] and i not in (13,)]
+    assert len(new_coarse) == 1 and not act[12]
+    np.testing.assert_allclose(np.asarray(c.position)[new_coarse[0]], x[:4].mean(0))
+    np.testing.assert_allclose(np.asarray(c.velocity)[new_coarse[0]], u[:4].mean(0))
+    children = [i for i in range(8, nf) if act[i]]
+    assert len(children) == 4
+    np.testing.assert_allclose(np.asarray(c.position)[children].mean(0), x[12])
+    assert np.allclose(np.abs(np.asarray(c.position)[children] - x[12]), 0.5 * L0)
+    after = _mass_momentum(np.asarray(c.position), np.asarray(c.velocity), act, nf)
+    for a, b in zip(before, after, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-12)
+    assert np.all(np.asarray(c.position)[~act] == park)
+
+
+def test_conversion_waits_and_says_so_when_no_spare_slot_is_left():
+    from mpsjax.multires import convert
+
+    nf, nc = 4, 1
+    mapping = BorderMapping.create(np.zeros(2) - 0.1, np.ones(2), lo=np.array([-np.inf, -np.inf]),
+                                   hi=np.array([0.2, np.inf]), l_fine=L0, n_fine=nf, n_particles=nf + nc,
+                                   re_max=3.1, skin=0.0, capacity_multiplier=1.3)
+    x = np.array([[0.2251, 0.1049], [0.2352, 0.1052], [0.2249, 0.1151], [0.2348, 0.1148], [0.5, 0.5]])
+    active = np.ones(5, bool)  # the only coarse slot is taken
+    c = convert(mapping, np.ones(5, bool), jnp.asarray(x), jnp.zeros((5, 2)), jnp.zeros(5), None,
+                jnp.asarray(active), np.array([-1.0, -1.0]), 8)
+    assert int(c.merged) == 0 and bool(c.out_of_slots) and np.asarray(c.active).all()
+
+
+def test_a_small_dam_break_flows_across_the_border_conserving_fluid_volume(tmp_path):
+    import h5py
+
+    from mpsjax.simulate import run
+
+    cfg = load_config(None, [
+        "particle_spacing=0.01", "tank.length=0.4", "tank.height=0.24", "fluid.blocks=[[0.0, 0.0, 0.16, 0.12]]",
+        "reference_height=0.12", "time.dt=5e-4", "time.end=0.35", "time.output_every=0.05", "probes.pressure=[]",
+        "multires.enabled=true", "multires.fine_region=[0.2, -.inf, .inf, .inf]", "multires.spare=1.0"])
+    res = run(cfg, tmp_path)
+    d = res.diagnostics
+    assert d["converted"].sum() >= 40  # coarse particles split as the front enters the fine region
+    assert not d["overflow"].any() and d["ppe_converged"].all()
+    with h5py.File(res.path) as f:
+        vols = []
+        for name in sorted(f["snapshots"]):
+            g = f["snapshots"][name]
+            fluid = g["kind"][:] == 0
+            assert np.all(g["position"][:][:, 1] > -0.1)  # parked spare slots are not written
+            vols.append(np.sum(g["spacing"][:][fluid] ** 2))
+    np.testing.assert_allclose(vols, vols[0], rtol=1e-12)  # 1 coarse = 4 fine, exactly
+    assert np.max(np.asarray(res.state.position)[np.asarray(res.state.active) & (res.model.kind == 0), 0]) > 0.25
