@@ -82,6 +82,25 @@ def _pcg(matvec, b, x0, precondition, tol, maxiter):
     return x, k
 
 
+def _start(system: PoissonSystem, f, x0, precondition):
+    """Right-hand side and warm start on the unknowns only; Jacobi unless a preconditioner is given."""
+    f = jnp.where(system.unknown, f, 0.0)
+    x0 = jax.lax.stop_gradient(jnp.where(system.unknown, x0, 0.0))
+    if precondition is None:
+        precondition = jacobi(jax.lax.stop_gradient(system))
+    return f, x0, precondition
+
+
+def _info(system: PoissonSystem, f, p, iters, tol) -> SolveInfo:
+    """True relative residual after a solve; converged when it meets the tolerance (allowing the rounding of
+    the recursive residual)."""
+    fnorm = jnp.sqrt(jnp.vdot(f, f))
+    res = jnp.sqrt(jnp.sum((f - system.matvec(p)) ** 2))
+    rel = jnp.where(fnorm > 0, res / jnp.where(fnorm > 0, fnorm, 1.0), res)
+    return SolveInfo(iterations=iters, residual=jax.lax.stop_gradient(rel),
+                     converged=jax.lax.stop_gradient(rel <= 10 * tol))
+
+
 def jacobi(system: PoissonSystem) -> Callable:
     """Diagonal (Jacobi) preconditioner z = r / diag(K)."""
     inv_diag = 1.0 / system.diag
@@ -94,10 +113,7 @@ def solve(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: float, ma
 
     `precondition` (r -> z, symmetric positive definite, built from a constant copy of K) defaults to Jacobi.
     """
-    f = jnp.where(system.unknown, f, 0.0)
-    x0 = jax.lax.stop_gradient(jnp.where(system.unknown, x0, 0.0))
-    if precondition is None:
-        precondition = jacobi(jax.lax.stop_gradient(system))
+    f, x0, precondition = _start(system, f, x0, precondition)
 
     def _solve(mv, b):
         return _pcg(mv, b, x0, precondition, tol, maxiter)
@@ -106,28 +122,20 @@ def solve(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: float, ma
         return _pcg(mv, b, jnp.zeros_like(b), precondition, tol, maxiter)
 
     p, iters = jax.lax.custom_linear_solve(system.matvec, f, _solve, _tsolve, symmetric=True, has_aux=True)
-    fnorm = jnp.sqrt(jnp.vdot(f, f))
-    res = jnp.sqrt(jnp.sum((f - system.matvec(p)) ** 2))
-    rel = jnp.where(fnorm > 0, res / jnp.where(fnorm > 0, fnorm, 1.0), res)
-    # converged when the true residual meets the tolerance (allowing rounding of the recursive residual)
-    info = SolveInfo(iterations=iters, residual=jax.lax.stop_gradient(rel),
-                     converged=jax.lax.stop_gradient(rel <= 10 * tol))
-    return p, info
+    return p, _info(system, f, p, iters, tol)
 
 
 def solve_gmres(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: float, restart: int,
                 maxiter: int, precondition: Callable | None = None):
-    """Solve the asymmetric K P = f of a multiresolution model by restarted GMRES(restart), Jacobi-preconditioned.
+    """Solve the asymmetric K P = f of a multiresolution model by restarted GMRES(restart), preconditioned by
+    `precondition` (any r -> z, e.g. the multigrid V-cycle; Jacobi by default).
 
     Each cycle is one call of `jax.scipy.sparse.linalg.gmres` (maxiter=1, 'batched': `restart` Arnoldi steps);
     our loop around it stops on the true residual ||f - K P|| <= tol ||f|| or after maxiter Krylov steps and
     reports iterations = cycles x restart. Wrapped in `custom_linear_solve`; the transposed solve (derivatives)
     runs the same cycles on K^T.
     """
-    f = jnp.where(system.unknown, f, 0.0)
-    x0 = jax.lax.stop_gradient(jnp.where(system.unknown, x0, 0.0))
-    if precondition is None:
-        precondition = jacobi(jax.lax.stop_gradient(system))
+    f, x0, precondition = _start(system, f, x0, precondition)
     max_cycles = max(1, -(-maxiter // restart))
 
     def cycles(mv, b, x_start):
@@ -149,9 +157,4 @@ def solve_gmres(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: flo
 
     p, iters = jax.lax.custom_linear_solve(system.matvec, f, lambda mv, b: cycles(mv, b, x0),
                                            lambda mv, b: cycles(mv, b, jnp.zeros_like(b)), has_aux=True)
-    fnorm = jnp.sqrt(jnp.vdot(f, f))
-    res = jnp.sqrt(jnp.sum((f - system.matvec(p)) ** 2))
-    rel = jnp.where(fnorm > 0, res / jnp.where(fnorm > 0, fnorm, 1.0), res)
-    info = SolveInfo(iterations=iters, residual=jax.lax.stop_gradient(rel),
-                     converged=jax.lax.stop_gradient(rel <= 10 * tol))
-    return p, info
+    return p, _info(system, f, p, iters, tol)
