@@ -147,6 +147,8 @@ def plot(result: dict, path: Path) -> None:
         n = [s["all_fine"]["n_particles"] for s in sw]
         b.loglog(n, [s["all_fine"]["step_s"] for s in sw], "o-", label="all fine, single resolution (CG)")
         b.loglog(n, [s["coarse_75pct"]["step_s"] for s in sw], "s-", label="75% coarse, multiresolution (GMRES)")
+        ys = [s[k]["step_s"] for s in sw for k in ("all_fine", "coarse_75pct")]
+        b.set_ylim(0.5 * min(ys), 2 * max(ys))
         b.set_xlabel("particles of the all-fine model")
         b.set_ylabel("wall time per step (s)")
         b.legend(fontsize=8)
