@@ -1,12 +1,13 @@
 """Still water across a resolution border for 10 s (issue 5, time-domain check): bottom pressure on both sides,
 stability, fluid volume and resolution changes.
 
-    python experiments/multires_hydrostatic.py --out DIR [--end 10] [--set KEY=VALUE ...]
+    python experiments/multires_hydrostatic.py --out DIR [--end 10] [--set KEY=VALUE ...] [--rescore]
 
 Runs configs/hydrostatic_multires.yaml (0.6 m x 0.5 m of water, fine 1 cm for x < 0.3 m, coarse 2 cm beyond)
-into DIR/run/result.h5. Bottom pressure: each wall probe averaged over the second half of the run, over rho g H.
-Fluid volume: sum of (each particle's l0)^2 over the fluid particles of every snapshot. Writes
-DIR/multires_hydrostatic.json and DIR/multires_hydrostatic.png.
+into DIR/run/result.h5; `--rescore` only re-reads an existing one. Bottom pressure: each wall probe averaged over
+the second half of the run, over rho g H (H = reference_height); `left_5pct_at_s` / `left_10pct_at_s`: the
+first time after 0.2 s that a bottom probe leaves rho g H +- 5 % / 10 %. Fluid volume: sum of (each particle's
+l0)^2 over the fluid particles of every snapshot. Writes DIR/multires_hydrostatic.json and DIR/multires_hydrostatic.png.
 """
 
 from __future__ import annotations
@@ -23,7 +24,6 @@ from mpsjax.config import load_config
 from mpsjax.simulate import SimulationError, run
 
 ROOT = Path(__file__).resolve().parents[1]
-DEPTH = 0.5
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -31,15 +31,19 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--end", type=float, default=10.0)
     ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--rescore", action="store_true", help="only re-read DIR/run/result.h5 (no run)")
     args = ap.parse_args(argv)
     cfg = load_config(ROOT / "configs" / "hydrostatic_multires.yaml", [f"time.end={args.end}"] + args.set)
-    error = None
-    try:
-        res = run(cfg, args.out / "run")
-        d, wall = res.diagnostics, res.wall_time
-    except SimulationError as exc:
-        error, res = str(exc), None
+    error, res = None, None
+    if not args.rescore:
+        try:
+            res = run(cfg, args.out / "run")
+            d, wall = res.diagnostics, res.wall_time
+        except SimulationError as exc:
+            error = str(exc)
     with h5py.File(args.out / "run" / "result.h5") as f:
+        if args.rescore and f.attrs.get("status") == "failed":
+            error = str(f.attrs.get("message"))
         t = f["probes/bottom_fine/time"][:]
         bottom = {k: f[f"probes/{k}/value"][:] for k in ("bottom_fine", "bottom_coarse")}
         levels = {k: f[f"probes/{k}/value"][:] for k in ("level_fine", "level_coarse")}
@@ -47,15 +51,19 @@ def main(argv: list[str] | None = None) -> dict:
         for name in sorted(f["snapshots"]):
             g = f["snapshots"][name]
             fluid = g["kind"][:] == 0
-            vol.append(float(np.sum(g["spacing"][:][fluid] ** 2)))
+            spacing = g["spacing"][:] if "spacing" in g else np.full(fluid.shape, cfg.particle_spacing)
+            vol.append(float(np.sum(spacing[fluid] ** 2)))
             times.append(float(g.attrs["time"]))
         ms = f["diagnostics/max_speed"][:]
-    rgh = cfg.fluid.density * cfg.fluid.gravity * DEPTH
+    depth = cfg.reference_height  # H, the still-water depth
+    rgh = cfg.fluid.density * cfg.fluid.gravity * depth
     late = t >= t[-1] / 2
     out = {"end": float(t[-1]), "completed": error is None, "error": error,
            **{f"{k}_over_rho_g_H": float(v[late].mean() / rgh) for k, v in bottom.items()},
            **{f"{k}_std_over_mean": float(v[late].std() / v[late].mean()) for k, v in bottom.items()},
-           **{f"{k}_over_H": float(v[late].mean() / DEPTH) for k, v in levels.items()},
+           **{f"{k}_over_H": float(v[late].mean() / depth) for k, v in levels.items()},
+           "left_5pct_at_s": _stable_until(t, bottom, rgh, 0.05),
+           "left_10pct_at_s": _stable_until(t, bottom, rgh, 0.10),
            "max_speed": float(ms.max()), "max_speed_late": float(ms[late].max()),
            "volume_change": float(vol[-1] / vol[0] - 1), "volume_max_change": float(np.max(np.abs(
                np.array(vol) / vol[0] - 1)))}
@@ -67,6 +75,16 @@ def main(argv: list[str] | None = None) -> dict:
     json.dump(out, sys.stdout, indent=2)
     print()
     return out
+
+
+def _stable_until(t: np.ndarray, bottom: dict, rgh: float, band: float, settle: float = 0.2) -> float:
+    """First time after the start-up transient (t > settle s) that a bottom probe leaves rho g H +- band; the
+    end time if none does."""
+    off = np.zeros(len(t), bool)
+    for v in bottom.values():
+        off |= np.abs(v / rgh - 1.0) > band
+    off &= t > settle
+    return float(t[np.argmax(off)]) if off.any() else float(t[-1])
 
 
 def plot(t, bottom, rgh, times, vol, path: Path) -> None:

@@ -12,7 +12,12 @@ The triangulation is jittable: candidate edges are reference pairs closer than 1
 dropped when a shorter candidate edge crosses it (ties broken by particle index). On a lattice this keeps the axis
 edges and one diagonal per cell, which is a triangulation; on a perturbed one it keeps the shorter diagonal.
 The lattices must be aligned: coarse particles sit on fine-lattice nodes (see `geometry.build_multires_tank`).
-Every map is rebuilt at every step from the positions (fixed capacities, an overflow flag, host re-allocation).
+Every map is rebuilt at every step from the positions (fixed capacities, an overflow flag, host re-allocation),
+and it is made continuous in time where the report leaves it open, because every flip of the map is a jump in
+some particle's neighbourhood (a one-step pressure spike in still water):
+- sticky: each rebuild prefers the last step's representatives and triangle edges (STICKY_SIMPLIFY, STICKY_EDGE);
+- strays: a fine particle that crossed the border and waits to merge keeps representing its block, and a
+  fictitious particle fades out smoothly (`fictitious_fade`) as a real fine particle comes onto its site.
 """
 
 from __future__ import annotations
@@ -31,6 +36,9 @@ from mpsjax.ppe import PoissonSystem
 FINE, COARSE = 0, 1
 EDGE = 1.5  # longest triangulation edge, in coarse spacings (axis edges 1, diagonals 1.41)
 CLOSE = 12  # slots of the close-neighbour list used for the triangulation (8 on a lattice)
+STICKY_SIMPLIFY = 0.75  # a new representative must be nearer its block node by this much (l_fine^2, squared)
+FADE = (0.4, 0.8)  # a fictitious particle fades out as a real fine particle comes this close (l_fine)
+STICKY_EDGE = 0.15  # an edge of the last map counts this fraction shorter (keeps a diagonal until it is clearly long)
 
 
 @dataclass(frozen=True)
@@ -123,41 +131,59 @@ class BorderMapping:
 
     # ---- the map -------------------------------------------------------------------------------------------
 
-    def _blocks(self, phys: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray, int]:
-        """Flat index of the 2x2 fine-lattice block (coarse cell) of every position, its node, block count."""
+    def _blocks(self, phys: jnp.ndarray, shift: float = 0.0) -> tuple[jnp.ndarray, jnp.ndarray, int]:
+        """Flat index of the 2x2 fine-lattice block (coarse cell) of every position, its node, block count.
+
+        `shift` moves the block edges by that much (m) without moving the nodes."""
         lf, lc = self.l_fine, 2 * self.l_fine
         kmin = np.floor(self.origin / lc).astype(np.int64) - 1
         shape = tuple(int(s) for s in np.ceil(self.box / lc).astype(np.int64) + 3)
-        k = jnp.floor(phys / lc).astype(jnp.int32) - jnp.asarray(kmin, jnp.int32)
+        k = jnp.floor((phys - shift) / lc).astype(jnp.int32) - jnp.asarray(kmin, jnp.int32)
         k = jnp.clip(k, 0, jnp.asarray(shape, jnp.int32) - 1)
         block = jnp.ravel_multi_index(tuple(k.T), shape, mode="clip")
         node = (k + jnp.asarray(kmin, jnp.int32)).astype(phys.dtype) * lc + 1.5 * lf  # upper-right fine cell
         return block, node, int(np.prod(shape))
 
-    def simplify(self, x: jnp.ndarray, active: jnp.ndarray | None = None) -> jnp.ndarray:
-        """(N,) bool: per 2x2 block of the fine lattice in the band, the fine particle nearest the block node."""
+    def simplify(self, x: jnp.ndarray, active: jnp.ndarray | None = None,
+                 previous: jnp.ndarray | None = None) -> jnp.ndarray:
+        """(N,) bool: per 2x2 block of the fine lattice in the band, the fine particle nearest the block node.
+
+        A fine particle that strayed less than l_fine out of the box (it waits there until it can merge, see
+        `convert`) counts in the block of its projection onto the box, so the block keeps its representative.
+        With `previous` (last step's selection) the map is sticky: a block changes representative only when
+        another fine particle is nearer its node by STICKY_SIMPLIFY l_fine^2 in squared distance, so jitter does
+        not flip the selection.
+        """
         phys = x + jnp.asarray(self.origin, x.dtype)
-        _, depth = _box_distances(phys, jnp.asarray(self.lo, x.dtype), jnp.asarray(self.hi, x.dtype))
+        lo, hi = jnp.asarray(self.lo, x.dtype), jnp.asarray(self.hi, x.dtype)
+        out, depth = _box_distances(phys, lo, hi)
         n = x.shape[0]
         fine = jnp.arange(n) < self.n_fine
-        inside = jnp.all((phys > jnp.asarray(self.lo, x.dtype)) & (phys < jnp.asarray(self.hi, x.dtype)), axis=1)
-        band = fine & inside & (depth < self.band_fine)
+        band = fine & (depth < self.band_fine) & (out < self.l_fine)
         if active is not None:
             band = band & active
-        block, node, nb = self._blocks(phys)
+        inner = 0.3 * self.l_fine  # project strays just inside the box, into its edge blocks
+        proj = jnp.clip(phys, lo + inner, hi - inner)
+        # blocks shifted by l_fine/4 so that the node, the upper-right fine site of its block, lies 0.75 l_fine
+        # (not 0.5) from the nearest block edge: a representative jittering about its node keeps its block
+        block, node, nb = self._blocks(proj, 0.25 * self.l_fine)
         d2 = jnp.sum((phys - node) ** 2, axis=1)
+        if previous is not None:
+            d2 = d2 - jnp.where(previous, STICKY_SIMPLIFY * self.l_fine**2, 0.0)
         key = jnp.where(band, d2, jnp.inf)
         best = band & (key <= jax.ops.segment_min(key, block, num_segments=nb)[block])
         ids = jnp.where(best, jnp.arange(n), n)
         return best & (jnp.arange(n) == jax.ops.segment_min(ids, block, num_segments=nb)[block])
 
     def refine(self, x: jnp.ndarray, coarse_idx: jnp.ndarray, simplified: jnp.ndarray, band_cap: int,
-               fict_cap: int, active: jnp.ndarray | None = None):
+               fict_cap: int, active: jnp.ndarray | None = None, previous: jnp.ndarray | None = None):
         """Fictitious particles from the reference particles: parents (F, 2), in-use mask (F,), overflow flag.
 
         `coarse_idx` are the coarse rows' neighbour indices (over real particles, padded with N). Edges are
         found from the coarse rows of the band; a coarse-simplified edge closes the row of the fine lattice
-        between the border and the first coarse row.
+        between the border and the first coarse row. With `previous` (last step's parents, (F, 2), unused rows
+        (0, 0)) the triangulation is sticky: its edges count STICKY_EDGE shorter, so a near-square cell keeps its
+        diagonal instead of flipping with every jitter.
         """
         n, lc = x.shape[0], 2 * self.l_fine
         phys = x + jnp.asarray(self.origin, x.dtype)
@@ -184,7 +210,18 @@ class BorderMapping:
         xi, xj, xk, xl = xp[rows], xp[j], xp[kk], xp[ll]
         len_ij = jnp.sqrt(jnp.sum((xj - xi[:, None]) ** 2, axis=-1))  # (B, M)
         len_kl = jnp.sqrt(jnp.sum((xl - xk) ** 2, axis=-1))  # (B, P)
-        ok_kl = (kk < n) & (ll < n) & (len_kl < EDGE * lc)
+        ok_kl = (kk < n) & (ll < n) & (len_kl < EDGE * lc)  # the candidates' test, on true lengths
+        if previous is not None:  # edges of the last map: looked up by sorted (low, high) keys
+            pk = jnp.sort(jnp.minimum(previous[:, 0], previous[:, 1]).astype(jnp.int64) * n
+                          + jnp.maximum(previous[:, 0], previous[:, 1]))
+
+            def was_edge(a, b):
+                k = jnp.minimum(a, b).astype(jnp.int64) * n + jnp.maximum(a, b)
+                pos = jnp.clip(jnp.searchsorted(pk, k), 0, pk.shape[0] - 1)
+                return (pk[pos] == k) & (a != b)
+
+            len_ij = len_ij * jnp.where(was_edge(i, j), 1.0 - STICKY_EDGE, 1.0)
+            len_kl = len_kl * jnp.where(was_edge(kk, ll), 1.0 - STICKY_EDGE, 1.0)
 
         def c(a, axis):
             return a[..., axis]
@@ -209,7 +246,9 @@ class BorderMapping:
         shorter = (lkl < lij - 1e-9 * lc) | (tie & first)
         dropped = jnp.any(cross & shorter & ok_kl[:, None, :], axis=2)
         mid = 0.5 * (xi[:, None, :] + xj) + jnp.asarray(self.origin, x.dtype)
-        outside = jnp.any((mid < jnp.asarray(self.lo, x.dtype)) | (mid > jnp.asarray(self.hi, x.dtype)), axis=-1)
+        lo, hi = jnp.asarray(self.lo, x.dtype), jnp.asarray(self.hi, x.dtype)
+        mid_depth = jnp.maximum(jnp.min(jnp.minimum(mid - lo, hi - mid), axis=-1), 0.0)
+        outside = mid_depth < self.l_fine  # a midpoint just inside the box fades out near real fine particles
         once = (j > i) | (j < self.n_fine)  # a coarse-coarse edge from its lower index, a coarse-fine one always
         edge = (j < n) & once & (i < n) & outside & ~dropped
         flat = edge.ravel()
@@ -220,16 +259,18 @@ class BorderMapping:
         parents = jnp.where(used[:, None], parents, 0)
         return parents, used, band_over | (jnp.sum(flat) > fict_cap)
 
-    def _map(self, x: jnp.ndarray, caps: tuple, active: jnp.ndarray | None = None):
+    def _map(self, x: jnp.ndarray, caps: tuple, active: jnp.ndarray | None = None,
+             previous: MappedTable | None = None):
         cell_f, cell_c, width_f, width_c, band_cap, fict_cap, fict_row = caps
         n, nf = x.shape[0], self.n_fine
         act = jnp.ones(n, bool) if active is None else active
-        simplified = self.simplify(x, act)
+        simplified = self.simplify(x, act, None if previous is None else previous.simplified)
         coarse = (jnp.arange(n) >= nf) & act
         idx_c, over_c = build_pairs(self.grid_coarse, x[nf:], x, self.radius_coarse, cell_c, width_c,
                                     eligible=coarse | simplified, self_index=jnp.arange(nf, n, dtype=jnp.int32),
                                     query_mask=act[nf:])
-        parents, used, over_r = self.refine(x, idx_c, simplified, band_cap, fict_cap, act)
+        prev_parents = None if previous is None else jnp.where(previous.fictitious[:, None], previous.parents, 0)
+        parents, used, over_r = self.refine(x, idx_c, simplified, band_cap, fict_cap, act, prev_parents)
         fpos = 0.5 * (x[parents[:, 0]] + x[parents[:, 1]])
         points = jnp.concatenate([x, fpos])
         eligible = jnp.concatenate([act, used])
@@ -249,9 +290,10 @@ class BorderMapping:
 
     # ---- NeighborSearch interface -------------------------------------------------------------------------
 
-    def allocate(self, position: jnp.ndarray, extra_capacity: int = 0,
-                 active: jnp.ndarray | None = None) -> MappedTable:
-        """Size every capacity from the map at `position` (host side), with capacity_multiplier and extra slots.
+    def allocate(self, position: jnp.ndarray, extra_capacity: int = 0, active: jnp.ndarray | None = None,
+                 previous: MappedTable | None = None) -> MappedTable:
+        """Size every capacity from the map at `position` (host side), with capacity_multiplier and extra slots;
+        a re-allocation passes the table it replaces as `previous`, so the map sticks to it as `update` does.
 
         Capacities of the band and the cells also cover the region near the border filled at both resolutions
         (the spare slots of a model with conversions fill it as fluid crosses)."""
@@ -274,7 +316,7 @@ class BorderMapping:
         band = max(8, int(np.ceil(n_band * mult)) + extra)
         fict = 4 * band
         probe_caps = (cell_f, cell_c, cell_f * 9, cell_c * 9, band, fict, fict)
-        probe, _ = self._map(x, probe_caps, jnp.asarray(act))
+        probe, _ = self._map(x, probe_caps, jnp.asarray(act), previous)
         m = x.shape[0] + fict
         filled = np.asarray(probe.idx < m)
         nf = self.n_fine
@@ -283,13 +325,14 @@ class BorderMapping:
         fict_row = int(np.asarray((probe.idx >= x.shape[0]) & (probe.idx < m)).sum(axis=1).max())
         caps = (cell_f, cell_c, int(dens_f * mult) + extra, int(dens_c * mult) + extra, band, fict,
                 max(1, int(fict_row * mult) + extra))
-        table, _ = self._map(x, caps, jnp.asarray(act))
+        table, _ = self._map(x, caps, jnp.asarray(act), previous)
         return table
 
     def update(self, position: jnp.ndarray, table: MappedTable, active: jnp.ndarray | None = None) -> MappedTable:
-        """Rebuild the map at `position` (every step: the map follows the particles), keeping the capacities."""
+        """Rebuild the map at `position` (every step: the map follows the particles), keeping the capacities;
+        the simplification and the triangulation stick to `table`'s where they are still valid."""
         x = position - jnp.asarray(self.origin, position.dtype)
-        new, _ = self._map(x, table.caps, active)
+        new, _ = self._map(x, table.caps, active, previous=table)
         return new.set(did_buffer_overflow=new.did_buffer_overflow | table.did_buffer_overflow)
 
     def rebuild(self, position: jnp.ndarray, table: MappedTable) -> MappedTable:
@@ -307,7 +350,23 @@ class BorderMapping:
         xij = jnp.stack([gather(points[:, a], table.idx) for a in range(position.shape[1])])
         xij = xij - position.T[:, :, None]
         r = jnp.where(valid, jnp.sqrt(component_sum(xij * xij)), jnp.inf)
-        return Pairs(idx=table.idx, valid=valid, xij=xij, r=r, parents=table.parents)
+        n, nf = position.shape[0], self.n_fine
+        f_slot = (table.idx >= n) & valid
+        f_slot = f_slot.at[nf:].set(False)  # only fine rows list fictitious particles
+        seg = jnp.where(f_slot, table.idx - n, m - n)
+        nearest = jax.ops.segment_min(jnp.where(f_slot, r, jnp.inf).ravel(), seg.ravel(),
+                                      num_segments=m - n + 1)[: m - n]
+        fade = fictitious_fade(nearest / self.l_fine)
+        factor = jnp.where(f_slot, jnp.concatenate([fade, jnp.ones(1, r.dtype)])[seg], 1.0)
+        return Pairs(idx=table.idx, valid=valid, xij=xij, r=r, parents=table.parents, factor=factor)
+
+
+def fictitious_fade(d: jnp.ndarray) -> jnp.ndarray:
+    """Kernel factor of a fictitious particle whose nearest real fine particle is d fine spacings away: 1 from
+    FADE[1] on (its place on the refined lattice is free), 0 below FADE[0] (a fine particle that strayed across
+    the border has taken it), smooth between, so a stray never sits on top of a fictitious particle."""
+    s = jnp.clip((d - FADE[0]) / (FADE[1] - FADE[0]), 0.0, 1.0)
+    return s * s * (3.0 - 2.0 * s)
 
 
 @jax.tree_util.register_dataclass

@@ -11,6 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax_md import partition, space
 
+from mpsjax.kernel import weight
+
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
@@ -27,6 +29,12 @@ class Pairs:
     xij: jnp.ndarray  # (d, N, K) r_j - r_i, component-major
     r: jnp.ndarray  # (N, K) |r_j - r_i|
     parents: jnp.ndarray | None = None  # (F, 2) real particles behind each fictitious neighbour (multiresolution)
+    factor: jnp.ndarray | None = None  # (N, K) kernel factor of every slot (fictitious ones fade near real ones)
+
+    def weight(self, re) -> jnp.ndarray:
+        """Kernel weights w(r_ij) of every slot for radius `re`, times the slot factor where there is one."""
+        w = weight(self.r, re)
+        return w if self.factor is None else w * self.factor
 
     def extend(self, values: jnp.ndarray) -> jnp.ndarray:
         """Values of the real particles followed by those of the fictitious ones: the mean of the two parents

@@ -106,7 +106,7 @@ def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | Non
                     break
                 realloc += 1  # re-run the chunk from its start with a larger table (never silently wrong)
                 extra += max(4, nbrs.idx.shape[1] // 4)
-                nbrs = allocate_neighbors(model, state, extra)
+                nbrs = allocate_neighbors(model, state, extra, previous=nbrs)
                 if realloc > 50:
                     raise SimulationError(f"step {done}: neighbour list keeps overflowing after {realloc} "
                                           "re-allocations")
@@ -142,11 +142,12 @@ def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | Non
                      reallocations=realloc, path=path)
 
 
-def allocate_neighbors(model: Model, state: ParticleState, extra_capacity: int = 0):
+def allocate_neighbors(model: Model, state: ParticleState, extra_capacity: int = 0, previous: object | None = None):
     """The first neighbour table (or border map) of a state, on the host; spare slots of a multiresolution
-    model are left out."""
+    model are left out, and a border map re-allocated from `previous` (the table at `state`) sticks to it."""
     if model.multires:
-        return model.search.allocate(state.position, extra_capacity=extra_capacity, active=state.active)
+        return model.search.allocate(state.position, extra_capacity=extra_capacity, active=state.active,
+                                     previous=previous)
     return model.search.allocate(state.position, extra_capacity=extra_capacity)
 
 

@@ -20,7 +20,6 @@ import jax.numpy as jnp
 from mpsjax import multigrid, multires, ppe
 from mpsjax.collision import collide
 from mpsjax.geometry import DUMMY, FLUID
-from mpsjax.kernel import weight
 from mpsjax.model import Model, Params, ParticleState
 from mpsjax.operators import corrective_matrix, divergence, gradient, laplacian, neighbour_count, number_density
 
@@ -109,7 +108,7 @@ def assemble_pressure(model: Model, rows: RowConstants, pairs, nbrs, unknown: jn
     fictitious neighbours through their parents), with the carrier mask and Laplacian weights of every slot."""
     carrier = jnp.asarray(model.kind) != DUMMY
     carrier_j = pairs.neighbour_values(carrier, fill=False)
-    w_l = weight(pairs.r, rows.re_lap)
+    w_l = pairs.weight(rows.re_lap)
     w_pp = jnp.where(carrier_j, w_l, 0.0)
     if model.multires:
         system = multires.assemble(pairs, w_pp, rows.lap_coef, unknown, carrier_j, shift, nbrs.fict_per_row)
@@ -167,8 +166,8 @@ def make_substages(model: Model) -> Stages:
         dt = params.dt
         moving = fluid & live(state)
         pt = geometry(state.position, nbrs)
-        n_t = number_density(weight(pt.r, re_n)) if source.pnd == "n^t" else None
-        visc = params.viscosity * laplacian(state.velocity, pt, weight(pt.r, re_l), n0_l, lam0)
+        n_t = number_density(pt.weight(re_n)) if source.pnd == "n^t" else None
+        visc = params.viscosity * laplacian(state.velocity, pt, pt.weight(re_l), n0_l, lam0)
         u_star = jnp.where(moving[:, None], state.velocity + dt * (visc + gravity_vector(params)), state.velocity)
         r_star = jnp.where(moving[:, None], state.position + dt * u_star, state.position)
         return Prediction(u_star=u_star, r_star=r_star, n_t=n_t)
@@ -182,11 +181,11 @@ def make_substages(model: Model) -> Stages:
         ps = geometry(pred.r_star, nbrs)
         if col.enabled:
             u_star = collide(u_star, ps, fluid & here, collision_distance, col.restitution)
-        n_star = number_density(weight(ps.r, re_n))
+        n_star = number_density(ps.weight(re_n))
         surface = model.is_surface(n_star, neighbour_count(ps, re_l)) & carrier & here
         unknown = carrier & here & ~surface
         n_src = n_star if source.pnd == "n*" else pred.n_t
-        div = divergence(u_star, ps, weight(ps.r, re_g), n0_g) if source.uses_divergence else None
+        div = divergence(u_star, ps, ps.weight(re_g), n0_g) if source.uses_divergence else None
         s = source(params, l0, n_src, n0_n, div)
         shift = rho * params.compressibility / dt**2
         system, carrier_j, w_l = assemble_pressure(model, rows, ps, nbrs, unknown, shift)
@@ -212,7 +211,7 @@ def make_substages(model: Model) -> Stages:
         """Corrector with the minimum-pressure gradient (dummies excluded), failure flags and diagnostics."""
         dt, rho = params.dt, params.density
         ps = prob.pairs
-        w_g = jnp.where(prob.carrier_j, weight(ps.r, re_g), 0.0)
+        w_g = jnp.where(prob.carrier_j, ps.weight(re_g), 0.0)
         if pc.gradient == "plain":
             p_ref = p
         else:
@@ -264,16 +263,21 @@ def make_step(model: Model) -> Callable:
     """One step (state, nbrs, params) -> (state, nbrs, diagnostics): predict, neighbour update at r*, project.
 
     A multiresolution model changes the resolution of the fluid particles that crossed the border right after
-    the predictor (at r*, `multires.convert`), then rebuilds its border map there.
+    the predictor (at r*, `multires.convert`), then rebuilds its border map there and evaluates n^t through the new
+    map at r^t = r* - dt u* (converted particles included), so the PND source and the PPE see the same map.
     """
     predict, project = make_stages(model)
     search = model.search
+    re_n = row_constants(model).re_pnd
 
     def step(state: ParticleState, nbrs, params: Params):
         pred = predict(state, nbrs, params)
         if model.multires:
             pred, state, count, short = _convert(model, pred, state)
             nbrs = search.update(jax.lax.stop_gradient(pred.r_star), nbrs, state.active)
+            if pred.n_t is not None:  # n^t through the map the PPE uses: a map change is no phantom compression
+                r_t = pred.r_star - params.dt * jnp.where((model.kind == FLUID)[:, None], pred.u_star, 0.0)
+                pred = dataclasses.replace(pred, n_t=number_density(search.pairs(r_t, nbrs).weight(re_n)))
         else:
             nbrs = search.update(jax.lax.stop_gradient(pred.r_star), nbrs)  # a constant of derivatives
         new, diag = project(state, pred, nbrs, params)

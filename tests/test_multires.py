@@ -37,7 +37,7 @@ def _block(perturb=0.0, seed=0, length=0.4, height=0.3, border=0.2):
 def _pnd(pos, mapping, table):
     pairs = mapping.pairs(jnp.asarray(pos), table)
     re = jnp.asarray(2.1 * L0 * mapping.scale)[:, None]
-    return np.asarray(number_density(weight(pairs.r, re))) / lattice_constants(2.1, 1.0).n0
+    return np.asarray(number_density(pairs.weight(re))) / lattice_constants(2.1, 1.0).n0
 
 
 def _regions(pos, nf, length=0.4, height=0.3, border=0.2):
@@ -93,6 +93,58 @@ def test_fictitious_particles_fill_the_fine_lattice_nodes_across_the_border_once
         for i in (20, 21, 22):
             for j in range(4, 26):
                 assert (i, j) in keys | real, (i, j)
+
+
+def _map_sets(table):
+    par = np.sort(np.asarray(table.parents)[np.asarray(table.fictitious)], axis=1)
+    return set(np.nonzero(np.asarray(table.simplified))[0].tolist()), {tuple(e) for e in par.tolist()}
+
+
+def test_the_map_sticks_to_the_last_one_while_particles_jitter_and_a_fresh_map_would_flip():
+    pos, nf, mapping = _block()
+    table = mapping.allocate(jnp.asarray(pos))
+    first = _map_sets(table)
+    rng = np.random.default_rng(7)
+    update = jax.jit(mapping.update)
+    fresh_changed = 0
+    for _ in range(5):  # jitter of +-3 % of each particle's l0 around the lattice
+        x = pos + rng.uniform(-0.03, 0.03, pos.shape) * L0 * mapping.scale[:, None]
+        table = update(jnp.asarray(x), table)
+        assert _map_sets(table) == first  # same representatives, same triangulation
+        fresh_changed += _map_sets(mapping.allocate(jnp.asarray(x))) != first
+    assert fresh_changed >= 1  # without the last map, ties flip diagonals
+
+
+def test_a_fine_particle_that_strays_onto_a_fictitious_site_fades_that_fictitious_particle_out():
+    pos, nf, mapping = _block()
+    x = jnp.asarray(pos)
+    table = mapping.allocate(x)
+    par = np.asarray(table.parents)[np.asarray(table.fictitious)]
+    fpos = 0.5 * (pos[par[:, 0]] + pos[par[:, 1]])
+    fine = np.arange(len(pos)) < nf
+    simplified = np.asarray(table.simplified)
+
+    def behind(f):  # the fine particle one spacing inside the border from a fictitious site
+        return int(np.argmin(np.where(fine, np.sum((pos - (f - [L0, 0])) ** 2, axis=1), np.inf)))
+
+    sites = [f for f in fpos if abs(f[0] - 0.205) < 1e-9 and 0.1 < f[1] < 0.2 and not simplified[behind(f)]]
+    site = sites[0]  # next to the border, in front of a fine particle that no coarse row sees
+    stray = behind(site)
+    moved = pos.copy()
+    moved[stray] = site + [0.05 * L0, 0.0]  # crossed the border, 0.05 l0 from the fictitious site
+    table = mapping.update(jnp.asarray(moved), table)
+    pairs = mapping.pairs(jnp.asarray(moved), table)
+    row = np.asarray(pairs.idx[stray])
+    r = np.asarray(pairs.r[stray])
+    factor = np.asarray(pairs.factor[stray])
+    on_site = (row >= len(pos)) & (r < 0.2 * L0)
+    assert on_site.sum() == 1 and factor[on_site][0] < 1e-6  # faded out
+    far = (row >= len(pos)) & (r > 0.9 * L0) & (r < 2.1 * L0)
+    assert far.sum() > 0 and np.all(factor[far] == 1.0)  # fictitious particles a spacing away are untouched
+    n = _pnd(moved, mapping, table)[stray]
+    assert 0.75 < n < 1.1  # one lattice site short (the stray's old site), not on top of a neighbour
+    w_on_site = float(weight(jnp.asarray(r[on_site][0]), 2.1 * L0))
+    assert w_on_site / lattice_constants(2.1, 1.0).n0 > 5  # what it would have added without the fade
 
 
 def test_gmres_solves_the_asymmetric_multiresolution_system_like_a_dense_solve():
