@@ -8,6 +8,7 @@ models carry 2 % spare slots (`multires.spare`), since nothing crosses the borde
 DIR/multires_perf.json and DIR/multires_perf.png.
 
     python experiments/multires_perf.py --out DIR [--l0 0.0333333] [--sizes 0.1,0.0666667] [--steps 20]
+        [--setups all_fine,fine_25pct] [--set KEY=VALUE ...]
 """
 
 from __future__ import annotations
@@ -34,8 +35,9 @@ from mpsjax.step import make_step  # noqa: E402
 LENGTH, HEIGHT, DEPTH = 120.0, 10.0, 8.0
 
 
-def _config(l0: float, fine_fraction: float | None, dt: float):
-    """fine_fraction None: single resolution at l0; otherwise fine where x < fraction * LENGTH."""
+def _config(l0: float, fine_fraction: float | None, dt: float, extra: list[str] | tuple[str, ...] = ()):
+    """fine_fraction None: single resolution at l0; otherwise fine where x < fraction * LENGTH; `extra` are
+    KEY=VALUE overrides for every setup (e.g. multigrid.cell=8)."""
     over = [f"particle_spacing={l0}", f"tank.length={LENGTH}", f"tank.height={HEIGHT}",
             f"fluid.blocks=[[0.0, 0.0, {LENGTH}, {DEPTH}]]", "probes.pressure=[]", f"time.dt={dt}",
             "time.end=1.0", f"reference_height={DEPTH}"]
@@ -43,7 +45,7 @@ def _config(l0: float, fine_fraction: float | None, dt: float):
         # still water: nothing crosses the border in 20 steps, so few spare slots (they cost like particles)
         over += ["multires.enabled=true", f"multires.fine_region=[-.inf, -.inf, {fine_fraction * LENGTH}, .inf]",
                  "multires.spare=0.02"]
-    return load_config(None, over)
+    return load_config(None, over + list(extra))
 
 
 def _snap(l0: float) -> float:
@@ -85,6 +87,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--dt", type=float, default=1e-3)
     ap.add_argument("--setups", default="", help="comma-separated subset of the Fig. 8a setups (default all)")
     ap.add_argument("--replot", action="store_true", help="only redraw DIR/multires_perf.png from its JSON")
+    ap.add_argument("--set", action="append", default=[], help="KEY=VALUE override applied to every setup")
     args = ap.parse_args(argv)
     if args.replot:
         result = json.loads((args.out / "multires_perf.json").read_text())
@@ -98,16 +101,17 @@ def main(argv: list[str] | None = None) -> dict:
         setups = {k: v for k, v in setups.items() if k in args.setups.split(",")}
     result = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
               "cpu_count": __import__("os").cpu_count(), "date": date.today().isoformat(),
-              "backend": jax.default_backend(), "steps": args.steps, "dt": args.dt, "l0_fine": l0, "setups": {}}
+              "backend": jax.default_backend(), "steps": args.steps, "dt": args.dt, "l0_fine": l0,
+              "overrides": args.set, "setups": {}}
     for name, (spacing, frac) in setups.items():
-        r = time_steps(_config(spacing, frac, args.dt), args.steps)
+        r = time_steps(_config(spacing, frac, args.dt, args.set), args.steps)
         result["setups"][name] = r
         print(name, json.dumps(r), flush=True)
         (args.out / "multires_perf.json").write_text(json.dumps(result, indent=2))  # kept if stopped early
     sweep = []
     for s in [_snap(float(v)) for v in args.sizes.split(",") if v]:
-        fine = time_steps(_config(s, None, args.dt), args.steps)
-        multi = time_steps(_config(s, 0.25, args.dt), args.steps)
+        fine = time_steps(_config(s, None, args.dt, args.set), args.steps)
+        multi = time_steps(_config(s, 0.25, args.dt, args.set), args.steps)
         sweep.append({"l0": s, "all_fine": fine, "coarse_75pct": multi, "speedup": fine["step_s"] / multi["step_s"]})
         print("size", s, json.dumps(sweep[-1]), flush=True)
     result["size_sweep"] = sweep
