@@ -1,11 +1,12 @@
 """Calibrate c_s (P-PND-DF) on the Lobovsky dam break against sensor 1 of Lobovsky et al. (2014), for several Δt.
 
-    python experiments/calibrate_cs.py --l0 0.01 --dt 2.5e-4,5e-4 --window 3,5 --steps 10 \
-        --out experiments/results/calibrate_cs_l0_10mm
+    python experiments/calibrate_cs.py --l0 0.01 --dt 2.5e-4,5e-4 --window 3,5 --steps 10 --mode segments \
+        --horizon 0.025 --out experiments/results/calibrate_cs_l0_10mm
 
-For each Δt: Adam on log c_s from --init (forward-mode gradient through the whole run), then NRMSD over the
-window before and after. Writes DIR/dt_<dt>/calibration.json (+ PNGs) and DIR/calibrate_cs.json.
-Each iteration costs about two forward runs to the end of the window (benchmarks/gradient_cost.py).
+For each Δt: Adam on log c_s from --init, then NRMSD over the window before and after. The gradient is the
+truncated-horizon one of `--mode segments` by default (the whole-run derivative is meaningless over this
+window: see the README); `--mode forward` takes the whole-run derivative. Writes DIR/dt_<dt>/calibration.json
+(+ PNGs) and DIR/calibrate_cs.json. An iteration costs a run to the window plus about two over the window.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ def main() -> None:
     ap.add_argument("--init", type=float, default=2.0)
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--lr", type=float, default=0.2)
+    ap.add_argument("--mode", default="segments", choices=["forward", "segments"])
+    ap.add_argument("--horizon", type=float, default=0.025, help="segment length (s) of --mode segments")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--out", default="experiments/results/calibrate_cs_l0_10mm")
     args = ap.parse_args()
@@ -43,7 +46,8 @@ def main() -> None:
         cfg = load_config(None, [f"particle_spacing={args.l0}", f"time.dt={dt}", "pressure.source=P-PND-DF",
                                  *args.set])
         scale = np.sqrt(cfg.fluid.gravity / cfg.reference_height)
-        obj = make_objective(cfg, ["pressure.c_s"], data, "P1")
+        obj = make_objective(cfg, ["pressure.c_s"], data, "P1", mode=args.mode,
+                             horizon=args.horizon if args.mode == "segments" else None)
         loss0, t0, cp0 = obj.value([args.init])
         cal = calibrate(obj, [args.init], steps=args.steps, learning_rate=args.lr,
                         log=lambda line, dt=dt: print(f"dt={dt:g}: {line}", flush=True))
@@ -52,6 +56,7 @@ def main() -> None:
         after = nrmsd(t1 * scale, cp1, tau_e, cp_e, window)["range"]
         d = out / f"dt_{dt:g}"
         write_calibration(d / "calibration.json", cal, {"dt": dt, "l0": args.l0, "window": list(window),
+                                                         "mode": args.mode, "horizon_s": args.horizon,
                                                          "nrmsd_before": before, "nrmsd_after": after})
         plot_calibration(d, cal, data, {f"c_s = {args.init:g}": (t0 * scale, cp0),
                                         f"c_s = {cal.value[0]:.3g}": (t1 * scale, cp1)}, "P1")
@@ -62,7 +67,8 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "calibrate_cs.json").write_text(json.dumps(
         {"date": date.today().isoformat(), "machine": f"{platform.machine()} {platform.processor()}".strip(),
-         "l0": args.l0, "window": list(window), "init": args.init, "rows": rows}, indent=2))
+         "l0": args.l0, "window": list(window), "init": args.init, "mode": args.mode, "horizon_s": args.horizon,
+         "rows": rows}, indent=2))
 
 
 if __name__ == "__main__":

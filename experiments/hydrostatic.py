@@ -35,12 +35,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--l0", type=float, default=0.02)
     ap.add_argument("--end", type=float, default=1.5)
+    ap.add_argument("--sources", default=",".join(SOURCES), help="comma-separated source terms (default: all four)")
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--out", default="experiments/results/hydrostatic")
     args = ap.parse_args()
     out = Path(args.out)
     rows = []
-    for source in SOURCES:
+    for source in args.sources.split(","):
         res = run(case(source, args.l0, args.end, args.set), out / source)
         e = hydrostatic_errors(res.path, DEPTH, (0.1, 0.3))
         late = res.diagnostics["time"] > res.diagnostics["time"][-1] / 2

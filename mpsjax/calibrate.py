@@ -13,6 +13,14 @@ series linearly interpolated to the data's τ). Its gradient runs through the wh
 Modes: "forward" (`jax.jvp`, one tangent per parameter, memory independent of the rollout length: the
 default for up to 4 parameters) and "reverse" (`jax.value_and_grad` over a scan of `jax.checkpoint`-ed chunks:
 memory grows with the number of chunks, not of steps; the default for more parameters).
+
+"segments" is for windows where particle motion is chaotic and the whole-run derivative is useless (its
+tangent grows without bound): the run is cut into segments of `horizon` seconds, and each segment's tangent
+starts from zero at the segment's simulated state. The gradient is then the sum over segments of the
+derivative of that segment's share of the loss with its start state held fixed: the effect of the parameter on
+the pressure within one horizon, without its chaotic long-range effect on the particle arrangement (the same
+truncation as truncated back-propagation through time). It is exact for each segment (tests check it against
+finite differences from the same start state) and biased for the whole window, by design.
 """
 
 from __future__ import annotations
@@ -35,9 +43,11 @@ from mpsjax.model import Model, Params, ParticleState, build_model
 from mpsjax.step import make_chunk
 
 # config key -> Params field of the parameters a calibration may fit (all positive)
+MODES = ("forward", "reverse", "segments")
 CALIBRATABLE = {"pressure.c_s": "c_s", "pressure.gamma": "gamma", "fluid.viscosity": "viscosity",
                 "pressure.compressibility": "compressibility"}
 FORWARD_MODE_MAX_PARAMS = 4
+DEFAULT_HORIZON = 0.025  # s, segment length of the "segments" gradient
 
 
 class CalibrationError(RuntimeError):
@@ -97,6 +107,8 @@ class Objective:
     _fns: dict = dataclasses.field(default_factory=dict)
     _extra: int = 0
     evaluations: int = 0
+    last_segments: list = dataclasses.field(default_factory=list)  # per segment of the last "segments" gradient
+    last_cp: tuple | None = None  # (t, Cp) of the last "segments" gradient's run
 
     @property
     def dt(self) -> float:
@@ -125,16 +137,20 @@ class Objective:
                   "unconverged": jnp.sum(unconverged), "escaped": jnp.sum(escaped)}
         return probes.reshape(-1, probes.shape[-1]), health
 
+    def _loss_of_series(self, series: jnp.ndarray, params: Params):
+        """Loss of one probe's pressure series (one value per step from step 1), and (t, Cp) of the series."""
+        cfg = self.model.cfg
+        scale = 1.0 / (params.density * params.gravity * cfg.reference_height)
+        t = params.dt * jnp.arange(1, series.shape[0] + 1)
+        t_data = jnp.asarray(self.data.tau) / jnp.sqrt(params.gravity / cfg.reference_height)
+        cp = jnp.interp(t_data, t, series * scale)
+        return jnp.mean((cp - jnp.asarray(self.data.cp)) ** 2), (t, series * scale)
+
     def _loss_of_params(self, params: Params):
         probes, health = self._rollout(params)
         i = self.model.probes.names.index(self.probe)
-        cfg = self.model.cfg
-        scale = 1.0 / (params.density * params.gravity * cfg.reference_height)
-        t = params.dt * jnp.arange(1, probes.shape[0] + 1)
-        t_data = jnp.asarray(self.data.tau) / jnp.sqrt(params.gravity / cfg.reference_height)
-        cp = jnp.interp(t_data, t, probes[:, i] * scale)
-        loss = jnp.mean((cp - jnp.asarray(self.data.cp)) ** 2)
-        return loss, (health, t, probes[:, i] * scale)
+        loss, (t, cp) = self._loss_of_series(probes[:, i], params)
+        return loss, (health, t, cp)
 
     def _compiled(self, kind: str) -> Callable:
         if kind not in self._fns:
@@ -178,29 +194,139 @@ class Objective:
         return float(loss), np.asarray(t), np.asarray(cp)
 
     def value_and_grad(self, values: Sequence[float]) -> tuple[float, np.ndarray]:
-        """Loss and d loss / d values (forward or reverse mode, as `mode`)."""
+        """Loss and d loss / d values (forward, reverse or truncated-horizon "segments" mode, as `mode`)."""
+        if self.mode == "segments":
+            return self._segments_value_and_grad(values)
         (loss, _), grad = self._call("grad", values)
         return float(loss), np.asarray(grad)
 
+    def _segment_fns(self) -> tuple[Callable, Callable, Callable]:
+        """Jitted (value chunk, chunk with its tangent from a fixed start state, d loss / d series)."""
+        if "segments" not in self._fns:
+            chunk = make_chunk(self.model, self.chunk_steps)
+            i = self.model.probes.names.index(self.probe)
+
+            def value(st, nb, values):
+                return chunk(st, nb, self.params(values))
+
+            def tangent(st, nb, values):
+                def f(vals):
+                    out = chunk(st, nb, self.params(vals))
+                    return out[2].probes[:, i], out
+
+                basis = jnp.eye(values.shape[0], dtype=values.dtype)
+                # the primal outputs do not depend on the tangent, but the batched PCG loop marks them
+                # batched: keep axis 0 and take member 0
+                _, tan, out = jax.vmap(lambda e: jax.jvp(f, (values,), (e,), has_aux=True))(basis)
+                return jax.tree_util.tree_map(lambda a: a[0], out), tan
+
+            def dloss(series, values):
+                return jax.grad(lambda s_: self._loss_of_series(s_, self.params(values))[0])(series)
+
+            self._fns["segments"] = (jax.jit(value), jax.jit(tangent), jax.jit(dloss))
+        return self._fns["segments"]
+
+    def _segments_value_and_grad(self, values: Sequence[float]) -> tuple[float, np.ndarray]:
+        """Truncated-horizon gradient (module docstring): a value run up to the window, then segments of
+        `chunk_steps` steps, each with its tangent started from zero; overflow re-runs the segment."""
+        from mpsjax.simulate import allocate_neighbors
+
+        value_fn, tangent_fn, dloss_fn = self._segment_fns()
+        v = jnp.asarray(values, self.model.dtype)
+        params = self.params(values)
+        cfg = self.model.cfg
+        t_window0 = self.data.window[0] / math.sqrt(cfg.fluid.gravity / cfg.reference_height)
+        s_len = self.chunk_steps
+        n_chunks = math.ceil(self.n_steps / s_len)
+        st, nb = self.state0, self.nbrs0
+        series, tangents, starts = [], [], []
+        for k in range(n_chunks):
+            needed = (k + 1) * s_len * self.dt >= t_window0 - self.dt  # the chunk reaches into the window
+            extra = 0
+            while True:
+                if needed:
+                    (st1, nb1, d), tan = tangent_fn(st, nb, v)
+                else:
+                    st1, nb1, d = value_fn(st, nb, v)
+                if not bool(jnp.any(d.overflow)):
+                    break
+                extra += max(4, nb.idx.shape[1] // 4)
+                nb = allocate_neighbors(self.model, st, extra, previous=nb)
+            if not bool(jnp.all(d.finite)) or int(jnp.sum(d.escaped)) > 0:
+                raise CalibrationError(f"{dict(zip(self.keys, values, strict=True))}: the run blew up "
+                                       f"(non-finite values or {int(jnp.sum(d.escaped))} escaped particle-steps) "
+                                       f"in steps {k * s_len + 1}..{(k + 1) * s_len}")
+            series.append(np.asarray(d.probes[:, self.model.probes.names.index(self.probe)]))
+            tangents.append(np.asarray(tan) if needed else np.zeros((len(values), s_len)))
+            starts.append((k, st, nb) if needed else None)
+            st, nb = st1, nb1
+        full = jnp.asarray(np.concatenate(series))
+        loss, (t, cp) = self._loss_of_series(full, params)
+        loss = float(loss)
+        self.last_cp = (np.asarray(t), np.asarray(cp))
+        w = np.asarray(dloss_fn(full, v)).reshape(n_chunks, s_len)
+        per_segment = np.einsum("kps,ks->kp", np.stack(tangents), w)
+        self.last_segments = [{"first_step": s0[0] * s_len + 1, "steps": s_len, "grad": g.tolist(),
+                               "_start": s0[1:], "_series": full, "_values": np.asarray(values, np.float64)}
+                              for s0, g in zip(starts, per_segment, strict=True) if s0 is not None]
+        self.evaluations += 1
+        return loss, per_segment.sum(axis=0)
+
+    def segment_finite_differences(self, rel_step: float) -> np.ndarray:
+        """Central differences (n_segments, n_params) of each segment's share of the loss, from the start states
+        of the last "segments" gradient and with the other segments' series held: what its gradient sums."""
+        if not self.last_segments:
+            raise RuntimeError("segment_finite_differences needs a 'segments' value_and_grad evaluation first")
+        value_fn = self._segment_fns()[0]
+        i = self.model.probes.names.index(self.probe)
+        x = self.last_segments[0]["_values"]
+        out = np.zeros((len(self.last_segments), len(x)))
+        for k, seg in enumerate(self.last_segments):
+            st, nb = seg["_start"]
+            lo = seg["first_step"] - 1
+            for j in range(len(x)):
+                h = rel_step * x[j]
+                losses = []
+                for sign in (1, -1):
+                    xs = x.copy()
+                    xs[j] += sign * h
+                    _, _, d = value_fn(st, nb, jnp.asarray(xs, self.model.dtype))
+                    if bool(jnp.any(d.overflow)):
+                        raise CalibrationError(f"segment from step {lo + 1}: neighbour table overflowed at "
+                                               f"{xs.tolist()}")
+                    series = seg["_series"].at[lo:lo + seg["steps"]].set(d.probes[:, i])
+                    losses.append(float(self._loss_of_series(series, self.params(xs))[0]))
+                out[k, j] = (losses[0] - losses[1]) / (2 * h)
+        return out
+
 
 def make_objective(cfg: Config, keys: Sequence[str], data: CpData, probe: str, mode: str | None = None,
-                   chunk_steps: int | None = None) -> Objective:
-    """Objective over the steps that reach the end of the data window (not `time.end`)."""
+                   chunk_steps: int | None = None, horizon: float | None = None) -> Objective:
+    """Objective over the steps that reach the end of the data window (not `time.end`); mode "segments" cuts
+    the gradient into segments of `horizon` seconds (default 0.025 s)."""
     keys = tuple(keys)
     for k in keys:
         if k not in CALIBRATABLE:
             raise ConfigError(f"param: {k!r} cannot be calibrated; allowed: {', '.join(CALIBRATABLE)}")
     if mode is None:
         mode = "forward" if len(keys) <= FORWARD_MODE_MAX_PARAMS else "reverse"
-    if mode not in ("forward", "reverse"):
-        raise ConfigError(f"mode: {mode!r} must be 'forward' or 'reverse'")
+    if mode not in MODES:
+        raise ConfigError(f"mode: {mode!r} must be one of {', '.join(MODES)}")
+    if horizon is not None and mode != "segments":
+        raise ConfigError(f"horizon: only the 'segments' mode takes a horizon (mode is {mode!r})")
     names = [p.name for p in cfg.probes.pressure]
     if probe not in names:
         raise ConfigError(f"probe: no pressure probe {probe!r} in the case (have: {', '.join(names)})")
     model, state, params = build_model(cfg)
     t_end = data.window[1] / math.sqrt(cfg.fluid.gravity / cfg.reference_height)
     n_steps = int(math.ceil(t_end / cfg.time.dt)) + 1
-    if chunk_steps is None:  # about sqrt(n) steps per chunk: balances stored carries against recomputation
+    if mode == "segments":
+        horizon = DEFAULT_HORIZON if horizon is None else horizon
+        if not (cfg.time.dt <= horizon <= n_steps * cfg.time.dt):
+            raise ConfigError(f"horizon: {horizon} s must lie between time.dt = {cfg.time.dt} s and the run to "
+                              f"the end of the window, {n_steps * cfg.time.dt:.4g} s")
+        chunk_steps = int(round(horizon / cfg.time.dt))
+    elif chunk_steps is None:  # about sqrt(n) steps per chunk: balances stored carries against recomputation
         chunk_steps = max(1, int(round(math.sqrt(n_steps))))
     return Objective(model=model, keys=keys, data=data, probe=probe, mode=mode, n_steps=n_steps,
                      chunk_steps=chunk_steps, state0=state, params0=params,

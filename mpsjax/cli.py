@@ -155,14 +155,15 @@ def _cmd_calibrate(args) -> int:
             raise ConfigError(f"--init: {args.init} must be positive")
         cfg = load_config(args.config, [*(args.set or []), f"{args.param}={args.init}"])
         data = CpData.from_csv(args.data, window)
-        obj = make_objective(cfg, [args.param], data, args.probe, mode=args.mode)
+        obj = make_objective(cfg, [args.param], data, args.probe, mode=args.mode, horizon=args.horizon)
     except ConfigError as exc:
         print(f"mpsjax: invalid calibration: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)
+    mode = obj.mode + (f" ({obj.chunk_steps}-step segments)" if obj.mode == "segments" else "")
     print(f"mpsjax: calibrating {args.param} from {args.init} against {args.data} at {args.probe}, tau in "
           f"{window[0]}..{window[1]} ({len(data.tau)} samples), {obj.n_steps} steps per evaluation, "
-          f"{obj.mode}-mode gradient, Adam, up to {args.steps} iterations")
+          f"{mode}-mode gradient, Adam, up to {args.steps} iterations")
     try:
         loss0, t0, cp0 = obj.value([args.init])
         cal = calibrate(obj, [args.init], steps=args.steps, learning_rate=args.lr,
@@ -174,6 +175,7 @@ def _cmd_calibrate(args) -> int:
     scale = (cfg.fluid.gravity / cfg.reference_height) ** 0.5
     path = write_calibration(out / "calibration.json", cal, {
         "probe": args.probe, "data": str(args.data), "window": list(window), "mode": obj.mode,
+        "horizon_s": obj.chunk_steps * obj.dt if obj.mode == "segments" else None,
         "loss_initial": loss0, "loss_final": loss1, "evaluations": obj.evaluations})
     pngs = plot_calibration(out, cal, data, {f"initial {args.init:g}": (t0 * scale, cp0),
                                              f"fitted {cal.value[0]:.4g}": (t1 * scale, cp1)}, args.probe)
@@ -226,8 +228,11 @@ def main(argv: list[str] | None = None) -> int:
     p_cal.add_argument("--window", required=True, help="tau window TAU0,TAU1 of the loss")
     p_cal.add_argument("--steps", type=int, default=30, help="optimiser iterations (default 30)")
     p_cal.add_argument("--lr", type=float, default=0.2, help="Adam learning rate on log(param) (default 0.2)")
-    p_cal.add_argument("--mode", choices=["forward", "reverse"], default=None,
-                       help="gradient mode (default: forward for up to 4 parameters)")
+    p_cal.add_argument("--mode", choices=["forward", "reverse", "segments"], default=None,
+                       help="gradient mode (default: forward for up to 4 parameters); segments: truncated-horizon "
+                       "gradient for chaotic windows")
+    p_cal.add_argument("--horizon", type=float, default=None,
+                       help="segment length in s of --mode segments (default 0.025)")
     p_cal.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key by dotted path")
     p_cal.add_argument("--out", required=True, help="output folder")
     p_cal.set_defaults(func=_cmd_calibrate)

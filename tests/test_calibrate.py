@@ -92,3 +92,33 @@ def test_calibrate_command_writes_json_and_figures(tmp_path, capsys):
     rc = main(["calibrate", str(case), "--data", str(data), "--probe", "L", "--param", "pressure.c_s",
                "--init", "-1", "--window", "0.2,0.6", "--out", str(out)])
     assert rc == 2 and "--init" in capsys.readouterr().err
+    rc = main(["calibrate", str(case), "--data", str(data), "--probe", "L", "--param", "pressure.c_s",
+               "--init", "3", "--window", "0.2,0.6", "--mode", "segments", "--horizon", "5", "--out", str(out)])
+    assert rc == 2 and "horizon: 5.0 s must lie between" in capsys.readouterr().err
+
+
+def test_segments_gradient_sums_segment_derivatives_from_fixed_start_states():
+    fwd, _, _ = _twin("P-PND-DF", "pressure.c_s", 2.0)
+    cfg = load_config(CASE, ["pressure.source=P-PND-DF"])
+    _, g_fwd = fwd.value_and_grad([3.0])
+    whole = make_objective(cfg, ["pressure.c_s"], fwd.data, "L", mode="segments", horizon=fwd.n_steps * fwd.dt)
+    _, g_whole = whole.value_and_grad([3.0])
+    np.testing.assert_allclose(g_whole, g_fwd, rtol=1e-9)  # one segment from t = 0 is the forward mode
+    seg = make_objective(cfg, ["pressure.c_s"], fwd.data, "L", mode="segments", horizon=0.03)
+    loss, g = seg.value_and_grad([3.0])
+    assert loss == pytest.approx(fwd.value([3.0])[0], rel=1e-9)  # the same trajectory
+    assert len(seg.last_segments) >= 3
+    fd = seg.segment_finite_differences(1e-4)
+    ad = np.array([s["grad"] for s in seg.last_segments])
+    np.testing.assert_allclose(ad, fd, rtol=0.02, atol=0.02 * np.abs(fd).max())
+    assert g[0] == pytest.approx(ad.sum())
+    assert abs(g[0] - g_fwd[0]) > 0.1 * abs(g_fwd[0])  # the truncation is real: not the whole-run derivative
+
+
+def test_segments_mode_rejects_a_bad_horizon():
+    cfg = load_config(CASE)
+    data = CpData.from_arrays(np.linspace(0, 1, 100), np.zeros(100), WINDOW)
+    with pytest.raises(ConfigError, match="horizon: 1e-05 s must lie between"):
+        make_objective(cfg, ["pressure.c_s"], data, "L", mode="segments", horizon=1e-5)
+    with pytest.raises(ConfigError, match="only the 'segments' mode takes a horizon"):
+        make_objective(cfg, ["pressure.c_s"], data, "L", mode="forward", horizon=0.02)

@@ -1,0 +1,122 @@
+"""Before/after timing of a change to one module, in one process: the step of the working tree against the same
+step with one module taken from a git revision, interleaved, from the same flowing state.
+
+    python benchmarks/ab_revision.py --rev HEAD --module multigrid --l0 0.005 --warm 0.3 --steps 80 --rounds 4
+
+The module at REV (`git show REV:mpsjax/MODULE.py`) is loaded under its own name and swapped into every mpsjax
+module that refers to it while variant "before" is traced; the module-level functions the step calls at trace
+time then come from REV. Both variants run `--steps` steps from the state at `--warm` s (run with the working
+tree), alternating for `--rounds` rounds, compile excluded; prints ms per step of each, their ratio, and the
+largest pressure and position difference between the variants after the first round (0 when the change keeps
+the arithmetic). Writes DIR/ab_revision.json with --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import platform
+import subprocess
+import sys
+import time
+from datetime import date
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import mpsjax
+from mpsjax.config import load_config
+from mpsjax.model import make_params
+from mpsjax.simulate import allocate_neighbors, run
+from mpsjax.step import make_chunk
+
+
+def load_revision(rev: str, module: str):
+    """mpsjax.MODULE as it was at git revision REV, as a separate module object."""
+    root = Path(mpsjax.__file__).resolve().parent.parent
+    src = subprocess.run(["git", "show", f"{rev}:mpsjax/{module}.py"], cwd=root, check=True, capture_output=True,
+                         text=True).stdout
+    spec = importlib.util.spec_from_loader(f"mpsjax_{module}_at_{rev}", loader=None)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up there
+    exec(compile(src, f"{rev}:mpsjax/{module}.py", "exec"), mod.__dict__)
+    return mod
+
+
+def swapped(module: str, replacement):
+    """Context: every loaded mpsjax module's attribute `module` (the imported module) set to `replacement`."""
+    current = sys.modules[f"mpsjax.{module}"]
+
+    class _Swap:
+        def __enter__(self):
+            self.patched = [m for name, m in sys.modules.items() if name.startswith("mpsjax.")
+                            and getattr(m, module, None) is current]
+            if not self.patched:
+                raise SystemExit(f"no mpsjax module imports mpsjax.{module} as a module; nothing to swap")
+            for m in self.patched:
+                setattr(m, module, replacement)
+
+        def __exit__(self, *exc):
+            for m in self.patched:
+                setattr(m, module, current)
+
+    return _Swap()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rev", required=True, help="git revision of the 'before' module")
+    ap.add_argument("--module", required=True, help="module name inside mpsjax, e.g. multigrid")
+    ap.add_argument("config", nargs="?", default=None, help="case (default: the Lobovsky dam break)")
+    ap.add_argument("--l0", type=float, default=0.005)
+    ap.add_argument("--warm", type=float, default=0.3, help="simulated seconds before the timing (s)")
+    ap.add_argument("--steps", type=int, default=80)
+    ap.add_argument("--rounds", type=int, default=4)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    cfg = load_config(args.config, [f"particle_spacing={args.l0}", f"time.end={args.warm}", *args.set])
+    warm = run(cfg)
+    model, state = warm.model, warm.state
+    params = make_params(cfg, model.dtype)
+    nbrs = allocate_neighbors(model, state)
+    old = load_revision(args.rev, args.module)
+    after = jax.jit(make_chunk(model, args.steps))
+    with swapped(args.module, old):
+        before = jax.jit(make_chunk(model, args.steps)).lower(state, nbrs, params).compile()
+    after = after.lower(state, nbrs, params).compile()
+    times: dict[str, list[float]] = {"before": [], "after": []}
+    diff = {}
+    for r in range(args.rounds):
+        outs = {}
+        for name, fn in (("before", before), ("after", after)) if r % 2 == 0 else (("after", after),
+                                                                                    ("before", before)):
+            t0 = time.perf_counter()
+            out = jax.block_until_ready(fn(state, nbrs, params))
+            times[name].append((time.perf_counter() - t0) / args.steps * 1e3)
+            outs[name] = out
+            if bool(np.any(np.asarray(out[2].overflow))):
+                raise SystemExit(f"{name}: the neighbour table overflowed within {args.steps} steps; use fewer")
+        if r == 0:
+            (sb, _, db), (sa, _, da) = outs["before"], outs["after"]
+            diff = {"pressure_max_abs_pa": float(np.max(np.abs(np.asarray(sb.pressure) - np.asarray(sa.pressure)))),
+                    "position_max_abs_l0": float(np.max(np.abs(np.asarray(sb.position) - np.asarray(sa.position))))
+                    / args.l0,
+                    "ppe_iterations_before": float(np.mean(np.asarray(db.ppe_iterations))),
+                    "ppe_iterations_after": float(np.mean(np.asarray(da.ppe_iterations)))}
+    res = {"date": date.today().isoformat(), "machine": f"{platform.machine()} {platform.processor()}".strip(),
+           "cpus": jax.local_device_count(), "rev": args.rev, "module": args.module, "l0": args.l0,
+           "n_particles": model.n_particles, "warm_s": args.warm, "steps": args.steps,
+           "ms_per_step": {k: v for k, v in times.items()},
+           "median_ms": {k: float(np.median(v)) for k, v in times.items()},
+           "after_over_before": float(np.median(times["after"]) / np.median(times["before"])), **diff}
+    print(json.dumps(res, indent=2))
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "ab_revision.json").write_text(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()
