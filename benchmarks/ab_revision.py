@@ -1,7 +1,9 @@
-"""Before/after timing of a change to one module, in one process: the step of the working tree against the same
-step with one module taken from a git revision, interleaved, from the same flowing state.
+"""Before/after timing of a change, in one process: the step of the working tree against the same step with one
+module taken from a git revision (--rev, --module) or with config overrides (--after-set), interleaved, from the
+same flowing state.
 
     python benchmarks/ab_revision.py --rev HEAD --module multigrid --l0 0.005 --warm 0.3 --steps 80 --rounds 4
+    python benchmarks/ab_revision.py --after-set multigrid.precision=float32 --l0 0.005
 
 The module at REV (`git show REV:mpsjax/MODULE.py`) is loaded under its own name and swapped into every mpsjax
 module that refers to it while variant "before" is traced; the module-level functions the step calls at trace
@@ -28,7 +30,7 @@ import numpy as np
 
 import mpsjax
 from mpsjax.config import load_config
-from mpsjax.model import make_params
+from mpsjax.model import build_model, make_params
 from mpsjax.simulate import allocate_neighbors, run
 from mpsjax.step import make_chunk
 
@@ -67,8 +69,10 @@ def swapped(module: str, replacement):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rev", required=True, help="git revision of the 'before' module")
-    ap.add_argument("--module", required=True, help="module name inside mpsjax, e.g. multigrid")
+    ap.add_argument("--rev", default=None, help="git revision of the 'before' module")
+    ap.add_argument("--module", default=None, help="module name inside mpsjax, e.g. multigrid")
+    ap.add_argument("--after-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config overrides of the 'after' variant only")
     ap.add_argument("config", nargs="?", default=None, help="case (default: the Lobovsky dam break)")
     ap.add_argument("--l0", type=float, default=0.005)
     ap.add_argument("--warm", type=float, default=0.3, help="simulated seconds before the timing (s)")
@@ -77,16 +81,25 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    if (args.rev is None) != (args.module is None) or (args.rev is None and not args.after_set):
+        raise SystemExit("give --rev and --module (a module at a revision), or --after-set (a config variant)")
     cfg = load_config(args.config, [f"particle_spacing={args.l0}", f"time.end={args.warm}", *args.set])
     warm = run(cfg)
     model, state = warm.model, warm.state
     params = make_params(cfg, model.dtype)
     nbrs = allocate_neighbors(model, state)
-    old = load_revision(args.rev, args.module)
-    after = jax.jit(make_chunk(model, args.steps))
-    with swapped(args.module, old):
+    model_after = model
+    if args.after_set:
+        cfg_after = load_config(args.config, [f"particle_spacing={args.l0}", f"time.end={args.warm}", *args.set,
+                                              *args.after_set])
+        model_after = build_model(cfg_after)[0]
+        assert model_after.n_particles == model.n_particles, "--after-set must keep the particle set"
+    after = jax.jit(make_chunk(model_after, args.steps)).lower(state, nbrs, params).compile()
+    if args.rev is not None:
+        with swapped(args.module, load_revision(args.rev, args.module)):
+            before = jax.jit(make_chunk(model, args.steps)).lower(state, nbrs, params).compile()
+    else:
         before = jax.jit(make_chunk(model, args.steps)).lower(state, nbrs, params).compile()
-    after = after.lower(state, nbrs, params).compile()
     times: dict[str, list[float]] = {"before": [], "after": []}
     diff = {}
     for r in range(args.rounds):
@@ -107,7 +120,8 @@ def main() -> None:
                     "ppe_iterations_before": float(np.mean(np.asarray(db.ppe_iterations))),
                     "ppe_iterations_after": float(np.mean(np.asarray(da.ppe_iterations)))}
     res = {"date": date.today().isoformat(), "machine": f"{platform.machine()} {platform.processor()}".strip(),
-           "cpus": jax.local_device_count(), "rev": args.rev, "module": args.module, "l0": args.l0,
+           "cpus": jax.local_device_count(), "rev": args.rev, "module": args.module, "after_set": args.after_set,
+           "l0": args.l0,
            "n_particles": model.n_particles, "warm_s": args.warm, "steps": args.steps,
            "ms_per_step": {k: v for k, v in times.items()},
            "median_ms": {k: float(np.median(v)) for k, v in times.items()},

@@ -70,6 +70,7 @@ def main() -> None:
     res["horizons"] = []
     for j, hz in enumerate(horizons):
         seg = make_objective(cfg, ["pressure.c_s"], data, "P1", mode="segments", horizon=hz)
+        seg.keep_segment_states = j == 0
         loss, grad = seg.value_and_grad([args.at])
         row = {"horizon_s": hz, "steps_per_segment": seg.chunk_steps, "segments": len(seg.last_segments),
                "loss": loss, "grad": float(grad[0])}

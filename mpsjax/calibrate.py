@@ -109,6 +109,7 @@ class Objective:
     evaluations: int = 0
     last_segments: list = dataclasses.field(default_factory=list)  # per segment of the last "segments" gradient
     last_cp: tuple | None = None  # (t, Cp) of the last "segments" gradient's run
+    keep_segment_states: bool = False  # keep each segment's start state (for segment_finite_differences)
 
     @property
     def dt(self) -> float:
@@ -242,7 +243,7 @@ class Objective:
         series, tangents, starts = [], [], []
         for k in range(n_chunks):
             needed = (k + 1) * s_len * self.dt >= t_window0 - self.dt  # the chunk reaches into the window
-            extra = 0
+            extra, grown = 0, 0
             while True:
                 if needed:
                     (st1, nb1, d), tan = tangent_fn(st, nb, v)
@@ -250,7 +251,10 @@ class Objective:
                     st1, nb1, d = value_fn(st, nb, v)
                 if not bool(jnp.any(d.overflow)):
                     break
-                extra += max(4, nb.idx.shape[1] // 4)
+                extra, grown = extra + max(4, nb.idx.shape[1] // 4), grown + 1
+                if grown > 20:
+                    raise CalibrationError(f"steps {k * s_len + 1}..{(k + 1) * s_len}: the neighbour table keeps "
+                                           f"overflowing ({nb.idx.shape[1]} slots per row)")
                 nb = allocate_neighbors(self.model, st, extra, previous=nb)
             if not bool(jnp.all(d.finite)) or int(jnp.sum(d.escaped)) > 0:
                 raise CalibrationError(f"{dict(zip(self.keys, values, strict=True))}: the run blew up "
@@ -258,7 +262,7 @@ class Objective:
                                        f"in steps {k * s_len + 1}..{(k + 1) * s_len}")
             series.append(np.asarray(d.probes[:, self.model.probes.names.index(self.probe)]))
             tangents.append(np.asarray(tan) if needed else np.zeros((len(values), s_len)))
-            starts.append((k, st, nb) if needed else None)
+            starts.append((k, (st, nb) if self.keep_segment_states else None) if needed else None)
             st, nb = st1, nb1
         full = jnp.asarray(np.concatenate(series))
         loss, (t, cp) = self._loss_of_series(full, params)
@@ -267,7 +271,7 @@ class Objective:
         w = np.asarray(dloss_fn(full, v)).reshape(n_chunks, s_len)
         per_segment = np.einsum("kps,ks->kp", np.stack(tangents), w)
         self.last_segments = [{"first_step": s0[0] * s_len + 1, "steps": s_len, "grad": g.tolist(),
-                               "_start": s0[1:], "_series": full, "_values": np.asarray(values, np.float64)}
+                               "_start": s0[1], "_series": full, "_values": np.asarray(values, np.float64)}
                               for s0, g in zip(starts, per_segment, strict=True) if s0 is not None]
         self.evaluations += 1
         return loss, per_segment.sum(axis=0)
@@ -275,8 +279,9 @@ class Objective:
     def segment_finite_differences(self, rel_step: float) -> np.ndarray:
         """Central differences (n_segments, n_params) of each segment's share of the loss, from the start states
         of the last "segments" gradient and with the other segments' series held: what its gradient sums."""
-        if not self.last_segments:
-            raise RuntimeError("segment_finite_differences needs a 'segments' value_and_grad evaluation first")
+        if not self.last_segments or self.last_segments[0]["_start"] is None:
+            raise RuntimeError("segment_finite_differences needs a 'segments' value_and_grad evaluation first, "
+                               "with keep_segment_states = True")
         value_fn = self._segment_fns()[0]
         i = self.model.probes.names.index(self.probe)
         x = self.last_segments[0]["_values"]

@@ -105,6 +105,7 @@ def test_segments_gradient_sums_segment_derivatives_from_fixed_start_states():
     _, g_whole = whole.value_and_grad([3.0])
     np.testing.assert_allclose(g_whole, g_fwd, rtol=1e-9)  # one segment from t = 0 is the forward mode
     seg = make_objective(cfg, ["pressure.c_s"], fwd.data, "L", mode="segments", horizon=0.03)
+    seg.keep_segment_states = True
     loss, g = seg.value_and_grad([3.0])
     assert loss == pytest.approx(fwd.value([3.0])[0], rel=1e-9)  # the same trajectory
     assert len(seg.last_segments) >= 3
