@@ -42,8 +42,8 @@ from mpsjax.metrics import load_reference
 from mpsjax.model import Model, Params, ParticleState, build_model
 from mpsjax.step import make_chunk
 
+MODES = ("forward", "reverse", "segments")  # gradient modes (module docstring)
 # config key -> Params field of the parameters a calibration may fit (all positive)
-MODES = ("forward", "reverse", "segments")
 CALIBRATABLE = {"pressure.c_s": "c_s", "pressure.gamma": "gamma", "fluid.viscosity": "viscosity",
                 "pressure.compressibility": "compressibility"}
 FORWARD_MODE_MAX_PARAMS = 4
