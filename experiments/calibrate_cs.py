@@ -56,7 +56,7 @@ def main() -> None:
         after = nrmsd(t1 * scale, cp1, tau_e, cp_e, window)["range"]
         d = out / f"dt_{dt:g}"
         write_calibration(d / "calibration.json", cal, {"dt": dt, "l0": args.l0, "window": list(window),
-                                                         "mode": args.mode, "horizon_s": args.horizon,
+                                                         "mode": args.mode, "horizon_s": obj.horizon,
                                                          "nrmsd_before": before, "nrmsd_after": after})
         plot_calibration(d, cal, data, {f"c_s = {args.init:g}": (t0 * scale, cp0),
                                         f"c_s = {cal.value[0]:.3g}": (t1 * scale, cp1)}, "P1")
@@ -67,8 +67,8 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "calibrate_cs.json").write_text(json.dumps(
         {"date": date.today().isoformat(), "machine": f"{platform.machine()} {platform.processor()}".strip(),
-         "l0": args.l0, "window": list(window), "init": args.init, "mode": args.mode, "horizon_s": args.horizon,
-         "rows": rows}, indent=2))
+         "l0": args.l0, "window": list(window), "init": args.init, "mode": args.mode,
+         "horizon_s": args.horizon if args.mode == "segments" else None, "rows": rows}, indent=2))
 
 
 if __name__ == "__main__":

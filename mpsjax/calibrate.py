@@ -109,11 +109,17 @@ class Objective:
     evaluations: int = 0
     last_segments: list = dataclasses.field(default_factory=list)  # per segment of the last "segments" gradient
     last_cp: tuple | None = None  # (t, Cp) of the last "segments" gradient's run
+    _last_run: tuple | None = None  # (values, probe series) of the last "segments" gradient
     keep_segment_states: bool = False  # keep each segment's start state (for segment_finite_differences)
 
     @property
     def dt(self) -> float:
         return float(self.params0.dt)
+
+    @property
+    def horizon(self) -> float | None:
+        """Segment length (s) of the "segments" gradient; None in the other modes."""
+        return self.chunk_steps * self.dt if self.mode == "segments" else None
 
     def params(self, values: Sequence[float]) -> Params:
         return dataclasses.replace(self.params0, **{CALIBRATABLE[k]: jnp.asarray(v, self.model.dtype)
@@ -239,6 +245,7 @@ class Objective:
         t_window0 = self.data.window[0] / math.sqrt(cfg.fluid.gravity / cfg.reference_height)
         s_len = self.chunk_steps
         n_chunks = math.ceil(self.n_steps / s_len)
+        i = self.model.probes.names.index(self.probe)
         st, nb = self.state0, self.nbrs0
         series, tangents, starts = [], [], []
         for k in range(n_chunks):
@@ -260,7 +267,7 @@ class Objective:
                 raise CalibrationError(f"{dict(zip(self.keys, values, strict=True))}: the run blew up "
                                        f"(non-finite values or {int(jnp.sum(d.escaped))} escaped particle-steps) "
                                        f"in steps {k * s_len + 1}..{(k + 1) * s_len}")
-            series.append(np.asarray(d.probes[:, self.model.probes.names.index(self.probe)]))
+            series.append(np.asarray(d.probes[:, i]))
             tangents.append(np.asarray(tan) if needed else np.zeros((len(values), s_len)))
             starts.append((k, (st, nb) if self.keep_segment_states else None) if needed else None)
             st, nb = st1, nb1
@@ -268,10 +275,10 @@ class Objective:
         loss, (t, cp) = self._loss_of_series(full, params)
         loss = float(loss)
         self.last_cp = (np.asarray(t), np.asarray(cp))
+        self._last_run = (np.asarray(values, np.float64), full)
         w = np.asarray(dloss_fn(full, v)).reshape(n_chunks, s_len)
         per_segment = np.einsum("kps,ks->kp", np.stack(tangents), w)
-        self.last_segments = [{"first_step": s0[0] * s_len + 1, "steps": s_len, "grad": g.tolist(),
-                               "_start": s0[1], "_series": full, "_values": np.asarray(values, np.float64)}
+        self.last_segments = [{"first_step": s0[0] * s_len + 1, "steps": s_len, "grad": g.tolist(), "_start": s0[1]}
                               for s0, g in zip(starts, per_segment, strict=True) if s0 is not None]
         self.evaluations += 1
         return loss, per_segment.sum(axis=0)
@@ -284,7 +291,7 @@ class Objective:
                                "with keep_segment_states = True")
         value_fn = self._segment_fns()[0]
         i = self.model.probes.names.index(self.probe)
-        x = self.last_segments[0]["_values"]
+        x, base = self._last_run
         out = np.zeros((len(self.last_segments), len(x)))
         for k, seg in enumerate(self.last_segments):
             st, nb = seg["_start"]
@@ -299,7 +306,7 @@ class Objective:
                     if bool(jnp.any(d.overflow)):
                         raise CalibrationError(f"segment from step {lo + 1}: neighbour table overflowed at "
                                                f"{xs.tolist()}")
-                    series = seg["_series"].at[lo:lo + seg["steps"]].set(d.probes[:, i])
+                    series = base.at[lo:lo + seg["steps"]].set(d.probes[:, i])
                     losses.append(float(self._loss_of_series(series, self.params(xs))[0]))
                 out[k, j] = (losses[0] - losses[1]) / (2 * h)
         return out

@@ -160,7 +160,7 @@ def _cmd_calibrate(args) -> int:
         print(f"mpsjax: invalid calibration: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)
-    mode = obj.mode + (f" ({obj.chunk_steps}-step segments)" if obj.mode == "segments" else "")
+    mode = obj.mode + (f" ({obj.chunk_steps}-step segments)" if obj.horizon else "")
     print(f"mpsjax: calibrating {args.param} from {args.init} against {args.data} at {args.probe}, tau in "
           f"{window[0]}..{window[1]} ({len(data.tau)} samples), {obj.n_steps} steps per evaluation, "
           f"{mode}-mode gradient, Adam, up to {args.steps} iterations")
@@ -175,7 +175,7 @@ def _cmd_calibrate(args) -> int:
     scale = (cfg.fluid.gravity / cfg.reference_height) ** 0.5
     path = write_calibration(out / "calibration.json", cal, {
         "probe": args.probe, "data": str(args.data), "window": list(window), "mode": obj.mode,
-        "horizon_s": obj.chunk_steps * obj.dt if obj.mode == "segments" else None,
+        "horizon_s": obj.horizon,
         "loss_initial": loss0, "loss_final": loss1, "evaluations": obj.evaluations})
     pngs = plot_calibration(out, cal, data, {f"initial {args.init:g}": (t0 * scale, cp0),
                                              f"fitted {cal.value[0]:.4g}": (t1 * scale, cp1)}, args.probe)
