@@ -3,6 +3,7 @@ PPE source terms, each source one batched Δt sweep (`mpsjax.sweep`).
 
     python experiments/source_terms.py --l0 0.01 --out experiments/results/source_terms_l0_10mm
     python experiments/source_terms.py --l0 0.01 --out ... --plot-only   # redo figures and tables
+    python experiments/source_terms.py --l0 0.005 --sources P-PND-DF --sequential --out ...  # members in turn
 
 Writes DIR/<source>/summary.csv and member result.h5 files, DIR/source_terms.csv (all rows),
 DIR/source_terms.md (table), DIR/cp_p1.png (Fig. 2 style: Cp(τ) at P1, one row per O-/P- pair, one curve per
@@ -34,12 +35,12 @@ PAIRS = [("O-PND", "P-PND"), ("O-PND-DF", "P-PND-DF")]
 def _run(args, out: Path) -> None:
     dts = [float(v) for v in args.dt.split(",")]
     log = {"date": date.today().isoformat(), "machine": f"{platform.machine()} {platform.processor()}".strip(),
-           "l0": args.l0, "dt": dts, "end": args.end, "set": args.set, "runs": {}}
+           "l0": args.l0, "dt": dts, "end": args.end, "set": args.set, "sequential": args.sequential, "runs": {}}
     for source in args.sources.split(","):
         t0 = time.perf_counter()
         res = sweep(None, "time.dt", dts, overrides=[f"particle_spacing={args.l0}", f"time.end={args.end}",
                                                      f"pressure.source={source}", *args.set],
-                    out_dir=out / source, progress=None)
+                    out_dir=out / source, progress=None, batched=False if args.sequential else None)
         log["runs"][source] = {"mode": res.mode, "wall_s": time.perf_counter() - t0,
                                "status": [m.status for m in res.members]}
         print(f"{source}: {res.mode} sweep of {len(dts)} members in {time.perf_counter() - t0:.0f} s; "
@@ -169,6 +170,8 @@ def main() -> None:
     ap.add_argument("--sources", default=",".join(SOURCE_TERMS))
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--out", default="experiments/results/source_terms_l0_10mm")
+    ap.add_argument("--sequential", action="store_true",
+                    help="run the Δt members one after another (cheaper on a CPU: Batched sweeps in the README)")
     ap.add_argument("--plot-only", action="store_true", help="only rebuild the tables and figures")
     args = ap.parse_args()
     out = Path(args.out)

@@ -37,17 +37,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpsjax.config import Config, ConfigError
+from mpsjax.config import CALIBRATABLE_KEYS, CALIBRATION_HORIZON, CALIBRATION_MODES, PARAM_KEYS, Config, ConfigError
 from mpsjax.metrics import load_reference
 from mpsjax.model import Model, Params, ParticleState, build_model
 from mpsjax.step import make_chunk
 
-MODES = ("forward", "reverse", "segments")  # gradient modes (module docstring)
-# config key -> Params field of the parameters a calibration may fit (all positive)
-CALIBRATABLE = {"pressure.c_s": "c_s", "pressure.gamma": "gamma", "fluid.viscosity": "viscosity",
-                "pressure.compressibility": "compressibility"}
+MODES = CALIBRATION_MODES  # gradient modes (module docstring)
+CALIBRATABLE = {k: PARAM_KEYS[k] for k in CALIBRATABLE_KEYS}  # config key -> Params field (all positive)
 FORWARD_MODE_MAX_PARAMS = 4
-DEFAULT_HORIZON = 0.025  # s, segment length of the "segments" gradient
+DEFAULT_HORIZON = CALIBRATION_HORIZON
 
 
 class CalibrationError(RuntimeError):

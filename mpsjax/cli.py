@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from mpsjax.config import ConfigError, load_config
+from mpsjax.config import CALIBRATABLE_KEYS, CALIBRATION_HORIZON, CALIBRATION_MODES, ConfigError, load_config
 
 
 class _Progress:
@@ -222,17 +222,16 @@ def main(argv: list[str] | None = None) -> int:
     p_cal.add_argument("config", nargs="?", default=None, help="YAML case file (default: Lobovsky dam break)")
     p_cal.add_argument("--data", required=True, help="csv with columns tau,cp")
     p_cal.add_argument("--probe", required=True, help="pressure probe compared with the data")
-    p_cal.add_argument("--param", required=True, help="key to fit: pressure.c_s, pressure.gamma, fluid.viscosity, "
-                       "pressure.compressibility")
+    p_cal.add_argument("--param", required=True, help="key to fit: " + ", ".join(CALIBRATABLE_KEYS))
     p_cal.add_argument("--init", required=True, type=float, help="initial value")
     p_cal.add_argument("--window", required=True, help="tau window TAU0,TAU1 of the loss")
     p_cal.add_argument("--steps", type=int, default=30, help="optimiser iterations (default 30)")
     p_cal.add_argument("--lr", type=float, default=0.2, help="Adam learning rate on log(param) (default 0.2)")
-    p_cal.add_argument("--mode", choices=["forward", "reverse", "segments"], default=None,
+    p_cal.add_argument("--mode", choices=CALIBRATION_MODES, default=None,
                        help="gradient mode (default: forward for up to 4 parameters); segments: truncated-horizon "
                        "gradient for chaotic windows")
     p_cal.add_argument("--horizon", type=float, default=None,
-                       help="segment length in s of --mode segments (default 0.025)")
+                       help=f"segment length in s of --mode segments (default {CALIBRATION_HORIZON})")
     p_cal.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key by dotted path")
     p_cal.add_argument("--out", required=True, help="output folder")
     p_cal.set_defaults(func=_cmd_calibrate)

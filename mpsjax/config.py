@@ -33,6 +33,13 @@ def _spec(default: Any = dataclasses.MISSING, *, lo=None, hi=None, lo_open=False
 
 
 SOURCE_TERMS = ("O-PND", "P-PND", "O-PND-DF", "P-PND-DF")
+# config keys whose values live in `model.Params` (batched by sweeps, differentiable) -> Params field
+PARAM_KEYS = {"time.dt": "dt", "fluid.density": "density", "fluid.viscosity": "viscosity",
+              "fluid.gravity": "gravity", "pressure.c_s": "c_s", "pressure.gamma": "gamma",
+              "pressure.compressibility": "compressibility"}
+CALIBRATABLE_KEYS = ("pressure.c_s", "pressure.gamma", "fluid.viscosity", "pressure.compressibility")  # all > 0
+CALIBRATION_MODES = ("forward", "reverse", "segments")  # gradient modes of `mpsjax.calibrate`
+CALIBRATION_HORIZON = 0.025  # s, default segment length of the "segments" gradient
 
 
 @dataclass(frozen=True)
@@ -73,6 +80,9 @@ class PressureConfig:
     pnd: str = _spec("report", choices=("report", "n*", "n^t"),
                      doc="PND in the source: 'report' = n* for O-PND, n^t for the others")
     compressibility: float = _spec(0.45e-9, lo=0, doc="artificial compressibility alpha, 1/Pa")
+    compressibility_time: str = _spec("source", choices=("source", "dt"),
+                                      doc="time scale T of the compressibility term rho alpha/T^2: 'source' = the "
+                                          "source term's own (dt for O-terms, l0/c_s for P-terms), or always dt")
     dummy_term: str = _spec("hydrostatic", choices=("none", "hydrostatic"),
                             doc="dummy neighbours in the PPE row: left out, or hydrostatic extrapolation")
     tolerance: float = _spec(1e-6, lo=0, hi=1e-2, lo_open=True, doc="relative residual of the PCG")

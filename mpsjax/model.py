@@ -142,7 +142,8 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
         mg = make_layout(search.origin, search.box, l0, c_lap.re * (2 if mr.enabled else 1), cell=m.cell,
                          coarsest=m.coarsest, omega=m.omega, sweeps=m.sweeps, symmetric=not mr.enabled)
     model = Model(cfg=cfg, l0=l0, dim=dim, dtype=dtype, kind=kind, c_pnd=c_pnd, c_grad=c_grad, c_lap=c_lap,
-                  source=make_source(cfg.pressure.source, cfg.pressure.pnd), is_surface=is_surface, search=search,
+                  source=make_source(cfg.pressure.source, cfg.pressure.pnd, cfg.pressure.compressibility_time),
+                  is_surface=is_surface, search=search,
                   probes=build_probes(cfg, position, kind, None if scale is None else scale * l0),
                   lower=lower, upper=upper, multigrid=mg, scale=scale, park=park)
     n = len(kind)

@@ -9,6 +9,10 @@ All have the form  <lap P>_i = k_n (n0 - n_i)/n0 + k_d <div u*>_i  (K-form right
 | O-PND-DF | 3   | gamma rho / dt^2 | rho / dt      | n^t                                |
 | P-PND-DF | 4   | rho c_s^2 / l0^2 | rho c_s / l0  | n^t                                |
 
+The compressibility term rho alpha/T^2 on the PPE diagonal (Tanaka & Masunaga 2010) takes the same time scale T
+as the source term: T = dt for the O-terms and T = l0/c_s for the P-terms (the report's substitution), so that
+the proposed PPE keeps no Δt-dependent coefficient. `pressure.compressibility_time = 'dt'` restores T = dt.
+
 The report writes Eq. 1 with n* and Eqs. 2-4 with n^t; `pressure.pnd` can force either for a study. With n^t the
 PND term corrects the density error accumulated up to the step, while the divergence of the predicted velocity u*
 (zero-velocity walls included) reacts to the compression the predictor is about to create.
@@ -32,6 +36,11 @@ class SourceTerm:
     pnd: str  # "n*" or "n^t"
     uses_divergence: bool
     coefficients: Callable  # (params, l0) -> (k_n, k_d)
+    time_scale: Callable  # (params, l0) -> T of the compressibility term rho alpha/T^2
+
+    def compressibility_shift(self, params, l0) -> jnp.ndarray:
+        """rho alpha/T^2, added to the PPE diagonal of the unknowns (K-form)."""
+        return params.density * params.compressibility / self.time_scale(params, l0) ** 2
 
     def __call__(self, params, l0: float, n: jnp.ndarray, n0: float, div: jnp.ndarray | None) -> jnp.ndarray:
         """S_i of <lap P>_i = S_i."""
@@ -50,10 +59,23 @@ def _proposed(params, l0):
     return params.density * params.c_s**2 / l0**2, params.density * params.c_s / l0
 
 
-def make_source(name: str, pnd: str = "report") -> SourceTerm:
+def _step_time(params, l0):
+    return params.dt
+
+
+def _wave_time(params, l0):
+    return l0 / params.c_s
+
+
+def make_source(name: str, pnd: str = "report", compressibility_time: str = "source") -> SourceTerm:
     """Resolve a source term by its report name ('O-PND', 'P-PND', 'O-PND-DF', 'P-PND-DF')."""
     if name not in SOURCE_TERMS:
         raise ValueError(f"pressure.source: {name!r} is not one of {', '.join(SOURCE_TERMS)}")
+    if compressibility_time not in ("source", "dt"):
+        raise ValueError(f"pressure.compressibility_time: {compressibility_time!r} is not 'source' or 'dt'")
     which = ("n*" if name == "O-PND" else "n^t") if pnd == "report" else pnd
-    coeffs = _original if name.startswith("O-") else _proposed
-    return SourceTerm(name=name, pnd=which, uses_divergence=name.endswith("-DF"), coefficients=coeffs)
+    original = name.startswith("O-")
+    coeffs = _original if original else _proposed
+    time_scale = _step_time if original or compressibility_time == "dt" else _wave_time
+    return SourceTerm(name=name, pnd=which, uses_divergence=name.endswith("-DF"), coefficients=coeffs,
+                      time_scale=time_scale)

@@ -174,7 +174,7 @@ def make_substages(model: Model) -> Stages:
 
     def prepare(state: ParticleState, pred: Prediction, nbrs, params: Params) -> PressureProblem:
         """Geometry at r*, collision, n*, free surface, source term and the assembled PPE."""
-        dt, rho = params.dt, params.density
+        rho = params.density
         gvec = gravity_vector(params)
         u_star = pred.u_star
         here = live(state)
@@ -187,7 +187,7 @@ def make_substages(model: Model) -> Stages:
         n_src = n_star if source.pnd == "n*" else pred.n_t
         div = divergence(u_star, ps, ps.weight(re_g), n0_g) if source.uses_divergence else None
         s = source(params, l0, n_src, n0_n, div)
-        shift = rho * params.compressibility / dt**2
+        shift = source.compressibility_shift(params, l0)
         system, carrier_j, w_l = assemble_pressure(model, rows, ps, nbrs, unknown, shift)
         f = -s
         if hydrostatic_dummies:  # dummy neighbour pressure extrapolated hydrostatically: known term to the rhs

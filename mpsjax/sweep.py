@@ -25,16 +25,13 @@ import jax.numpy as jnp
 import numpy as np
 import yaml
 
-from mpsjax.config import Config, ConfigError, load_config, to_yaml
+from mpsjax.config import PARAM_KEYS, Config, ConfigError, load_config, to_yaml
 from mpsjax.metrics import score_pressure
 from mpsjax.model import Model, Params, build_model, make_params
 from mpsjax.simulate import SimulationError, _append, _first_failure, _plan, _snapshot, open_writer, run
 from mpsjax.step import make_batched_chunk
 
-# config keys whose values live in Params (batched) -> Params field
-BATCHED_KEYS = {"time.dt": "dt", "fluid.density": "density", "fluid.viscosity": "viscosity",
-                "fluid.gravity": "gravity", "pressure.c_s": "c_s", "pressure.gamma": "gamma",
-                "pressure.compressibility": "compressibility"}
+BATCHED_KEYS = PARAM_KEYS  # config keys that only change Params: one vmapped computation
 SUMMARY_COLUMNS = ["result", "nrmsd", "peak_cp", "peak_tau", "oscillation", "wall_s", "status", "mode",
                    "dt_over_l0", "n_particles", "steps", "ppe_iterations_mean", "nrmsd_max", "impact_tau",
                    "message"]
