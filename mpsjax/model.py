@@ -4,13 +4,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import partial
+from functools import partial, reduce
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpsjax.config import Config
+from mpsjax.config import PARAM_KEYS, Config
 from mpsjax.geometry import FLUID, build_multires_tank, build_tank
 from mpsjax.kernel import LatticeConstants, lattice_constants
 from mpsjax.multigrid import MultigridLayout, make_layout
@@ -86,9 +86,7 @@ class Model:
 
 def make_params(cfg: Config, dtype=jnp.float64, **overrides) -> Params:
     """Params from a config; keyword overrides (e.g. dt=...) replace single values."""
-    values = dict(dt=cfg.time.dt, density=cfg.fluid.density, viscosity=cfg.fluid.viscosity,
-                  gravity=cfg.fluid.gravity, c_s=cfg.pressure.c_s, gamma=cfg.pressure.gamma,
-                  compressibility=cfg.pressure.compressibility)
+    values = {name: reduce(getattr, key.split("."), cfg) for key, name in PARAM_KEYS.items()}
     values.update(overrides)
     return Params(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
 
