@@ -22,6 +22,7 @@ import platform
 import subprocess
 import sys
 import time
+from contextlib import nullcontext
 from datetime import date
 from pathlib import Path
 
@@ -95,10 +96,8 @@ def main() -> None:
         model_after = build_model(cfg_after)[0]
         assert model_after.n_particles == model.n_particles, "--after-set must keep the particle set"
     after = jax.jit(make_chunk(model_after, args.steps)).lower(state, nbrs, params).compile()
-    if args.rev is not None:
-        with swapped(args.module, load_revision(args.rev, args.module)):
-            before = jax.jit(make_chunk(model, args.steps)).lower(state, nbrs, params).compile()
-    else:
+    old = nullcontext() if args.rev is None else swapped(args.module, load_revision(args.rev, args.module))
+    with old:
         before = jax.jit(make_chunk(model, args.steps)).lower(state, nbrs, params).compile()
     times: dict[str, list[float]] = {"before": [], "after": []}
     diff = {}

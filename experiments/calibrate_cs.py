@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mpsjax.calibrate import CpData, calibrate, make_objective, plot_calibration, write_calibration
-from mpsjax.config import load_config
+from mpsjax.config import CALIBRATION_HORIZON, load_config
 from mpsjax.metrics import load_lobovsky_sensor1, nrmsd
 
 
@@ -33,7 +33,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--lr", type=float, default=0.2)
     ap.add_argument("--mode", default="segments", choices=["forward", "segments"])
-    ap.add_argument("--horizon", type=float, default=0.025, help="segment length (s) of --mode segments")
+    ap.add_argument("--horizon", type=float, default=CALIBRATION_HORIZON, help="segment length (s) of --mode segments")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--out", default="experiments/results/calibrate_cs_l0_10mm")
     args = ap.parse_args()

@@ -42,10 +42,8 @@ from mpsjax.metrics import load_reference
 from mpsjax.model import Model, Params, ParticleState, build_model
 from mpsjax.step import make_chunk
 
-MODES = CALIBRATION_MODES  # gradient modes (module docstring)
 CALIBRATABLE = {k: PARAM_KEYS[k] for k in CALIBRATABLE_KEYS}  # config key -> Params field (all positive)
 FORWARD_MODE_MAX_PARAMS = 4
-DEFAULT_HORIZON = CALIBRATION_HORIZON
 
 
 class CalibrationError(RuntimeError):
@@ -320,8 +318,8 @@ def make_objective(cfg: Config, keys: Sequence[str], data: CpData, probe: str, m
             raise ConfigError(f"param: {k!r} cannot be calibrated; allowed: {', '.join(CALIBRATABLE)}")
     if mode is None:
         mode = "forward" if len(keys) <= FORWARD_MODE_MAX_PARAMS else "reverse"
-    if mode not in MODES:
-        raise ConfigError(f"mode: {mode!r} must be one of {', '.join(MODES)}")
+    if mode not in CALIBRATION_MODES:
+        raise ConfigError(f"mode: {mode!r} must be one of {', '.join(CALIBRATION_MODES)}")
     if horizon is not None and mode != "segments":
         raise ConfigError(f"horizon: only the 'segments' mode takes a horizon (mode is {mode!r})")
     names = [p.name for p in cfg.probes.pressure]
@@ -331,7 +329,7 @@ def make_objective(cfg: Config, keys: Sequence[str], data: CpData, probe: str, m
     t_end = data.window[1] / math.sqrt(cfg.fluid.gravity / cfg.reference_height)
     n_steps = int(math.ceil(t_end / cfg.time.dt)) + 1
     if mode == "segments":
-        horizon = DEFAULT_HORIZON if horizon is None else horizon
+        horizon = CALIBRATION_HORIZON if horizon is None else horizon
         if not (cfg.time.dt <= horizon <= n_steps * cfg.time.dt):
             raise ConfigError(f"horizon: {horizon} s must lie between time.dt = {cfg.time.dt} s and the run to "
                               f"the end of the window, {n_steps * cfg.time.dt:.4g} s")
