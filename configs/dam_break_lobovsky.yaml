@@ -14,6 +14,7 @@ tank:
   height: 0.6                  # wall height, m (nothing spills over)
   wall_layers: 1               # wall particles (pressure solved)
   dummy_layers: 2              # dummy particles behind them (PND only)
+  on_escape: stop              # a droplet thrown out of the top of the domain: stop | remove (and go on)
 time:
   dt: 2.5e-4                   # time step, s (PolyMPS uses the same)
   end: 1.0                     # simulated time, s (tau = 5.7)
@@ -23,7 +24,7 @@ pressure:
   c_s: 2.0                     # propagation speed of P-PND / P-PND-DF, m/s
   gamma: 0.01                  # relaxation coefficient of O-PND / O-PND-DF
   gradient: corrected          # minimum-pressure gradient with a corrective matrix | minimum | plain
-  tolerance: 1.0e-6            # PCG relative residual
+  tolerance: 1.0e-4            # PCG relative residual (pressure within 2e-4 rho g H of an exact solve)
   preconditioner: multigrid    # multigrid (cell-aggregation V-cycle, ~7x fewer iterations here) | jacobi
 neighbors:
   backend: cells               # cells (mpsjax sorted cell list) | jax-md (jax-md partition.neighbor_list)

@@ -56,6 +56,10 @@ class TankConfig:
     height: float = _spec(0.6, lo=0, lo_open=True, doc="wall height, m")
     wall_layers: int = _spec(1, lo=1, hi=4, doc="layers of wall particles (pressure solved)")
     dummy_layers: int = _spec(2, lo=1, hi=6, doc="layers of dummy particles behind them (PND only)")
+    on_escape: str = _spec("stop", choices=("stop", "remove"),
+                           doc="a fluid particle thrown out of the top of the domain (above the walls): stop the "
+                               "run, or remove it (counted in /diagnostics/removed) and go on; one leaving "
+                               "through a wall always stops the run")
 
 
 @dataclass(frozen=True)
@@ -85,7 +89,9 @@ class PressureConfig:
                                           "source term's own (dt for O-terms, l0/c_s for P-terms), or always dt")
     dummy_term: str = _spec("hydrostatic", choices=("none", "hydrostatic"),
                             doc="dummy neighbours in the PPE row: left out, or hydrostatic extrapolation")
-    tolerance: float = _spec(1e-6, lo=0, hi=1e-2, lo_open=True, doc="relative residual of the PCG")
+    tolerance: float = _spec(1e-4, lo=0, hi=1e-2, lo_open=True,
+                             doc="relative residual of the PCG (1e-4: pressure within 2e-4 rho g H of the exact "
+                                 "solve, benchmarks/ppe_tolerance.py)")
     max_iterations: int = _spec(1000, lo=1, doc="PCG iteration cap per step")
     max_failed_steps: int = _spec(5, lo=1, doc="stop after this many consecutive unconverged PPE solves")
     clamp_negative: bool = _spec(True, doc="set negative pressure to 0")
@@ -109,6 +115,9 @@ class CollisionConfig:
     enabled: bool = _spec(True, doc="collision model against particle clustering")
     distance: float = _spec(0.85, lo=0.1, hi=1.0, doc="collision distance in l0")
     restitution: float = _spec(0.2, lo=0.0, hi=1.0, doc="coefficient of restitution")
+    duration: str = _spec("step", choices=("step", "l0/c_s"),
+                          doc="time a collision takes: one step (Lee et al. 2011), or the report's physical time "
+                              "l0/c_s, a fraction min(1, c_s dt/l0) of the impulse per step")
 
 
 @dataclass(frozen=True)
@@ -385,6 +394,9 @@ def _validate_multires(cfg: Config) -> None:
     m = cfg.multires
     if not m.enabled:
         return
+    if cfg.tank.on_escape != "stop":
+        raise ConfigError("tank.on_escape: only 'stop' with multires.enabled (its spare slots are managed by the "
+                          "resolution changes)")
     lc = 2 * cfg.particle_spacing
     box = m.fine_region
     if not (isinstance(box, list) and len(box) == 4 and all(isinstance(v, (int, float)) for v in box)):

@@ -145,6 +145,8 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
                   probes=build_probes(cfg, position, kind, None if scale is None else scale * l0),
                   lower=lower, upper=upper, multigrid=mg, scale=scale, park=park)
     n = len(kind)
+    if cfg.tank.on_escape == "remove":  # removed particles become inactive slots
+        active = np.ones(n, bool)
     state = ParticleState(position=jnp.asarray(position, dtype), velocity=jnp.zeros((n, dim), dtype),
                           pressure=jnp.zeros(n, dtype), time=jnp.asarray(0.0, dtype), step=jnp.asarray(0),
                           active=None if active is None else jnp.asarray(active))

@@ -36,6 +36,7 @@ class StepDiagnostics:
     n_surface: jnp.ndarray
     max_speed: jnp.ndarray
     escaped: jnp.ndarray  # number of fluid particles outside the domain
+    removed: jnp.ndarray  # fluid particles thrown out of the top and removed at this step (tank.on_escape)
     finite: jnp.ndarray  # all positions and pressures finite
     overflow: jnp.ndarray  # neighbour list overflowed at this step
     worst: jnp.ndarray  # index of the first escaped or non-finite particle (0 if none)
@@ -155,6 +156,8 @@ def make_substages(model: Model) -> Stages:
     lower = jnp.asarray(model.lower, dtype)
     upper = jnp.asarray(model.upper, dtype)
     probes = model.probes
+    remove_escaped = cfg.tank.on_escape == "remove"
+    parking_height = float(model.upper[-1]) + 4.0 * float(model.c_lap.re)  # beyond every kernel of the domain
 
     def gravity_vector(params):
         return jnp.concatenate([jnp.zeros(model.dim - 1, dtype), -params.gravity[None]])
@@ -180,7 +183,8 @@ def make_substages(model: Model) -> Stages:
         here = live(state)
         ps = geometry(pred.r_star, nbrs)
         if col.enabled:
-            u_star = collide(u_star, ps, fluid & here, collision_distance, col.restitution)
+            fraction = 1.0 if col.duration == "step" else jnp.minimum(1.0, params.c_s * params.dt / l0)
+            u_star = collide(u_star, ps, fluid & here, collision_distance, col.restitution, fraction)
         n_star = number_density(ps.weight(re_n))
         surface = model.is_surface(n_star, neighbour_count(ps, re_l)) & carrier & here
         unknown = carrier & here & ~surface
@@ -223,16 +227,26 @@ def make_substages(model: Model) -> Stages:
         du = jnp.where(moving[:, None], -(dt / rho) * grad_p, 0.0)
         position = prob.r_star + dt * du
         velocity = prob.u_star + du
-        new = ParticleState(position=position, velocity=velocity, pressure=p, time=state.time + dt,
-                            step=state.step + 1, active=state.active)
         outside = jnp.any((position < lower) | (position > upper), axis=1) & moving
+        active, removed = state.active, jnp.zeros_like(outside)
+        if remove_escaped:  # out of the top only (x within the box): over the walls, not through one
+            removed = outside & (position[:, -1] > upper[-1]) & jnp.all(
+                (position[:, :-1] >= lower[:-1]) & (position[:, :-1] <= upper[:-1]), axis=1)
+            outside = outside & ~removed
+            active = active & ~removed
+            position = jnp.where(removed[:, None], position.at[:, -1].set(parking_height), position)
+            velocity = jnp.where(removed[:, None], 0.0, velocity)
+            p = jnp.where(removed, 0.0, p)
+        new = ParticleState(position=position, velocity=velocity, pressure=p, time=state.time + dt,
+                            step=state.step + 1, active=active)
         bad = outside | ~jnp.all(jnp.isfinite(position), axis=1) | ~jnp.isfinite(p)
         worst = jnp.argmax(bad)
         diag = StepDiagnostics(
             time=new.time, ppe_iterations=info.iterations, ppe_residual=info.residual,
             ppe_converged=info.converged, n_surface=jnp.sum(prob.surface & moving),
             max_speed=jnp.sqrt(jnp.max(jnp.sum(jnp.where(moving[:, None], velocity**2, 0.0), axis=1))),
-            escaped=jnp.sum(outside), finite=jnp.all(jnp.isfinite(position)) & jnp.all(jnp.isfinite(p)),
+            escaped=jnp.sum(outside), removed=jnp.sum(removed),
+            finite=jnp.all(jnp.isfinite(position)) & jnp.all(jnp.isfinite(p)),
             overflow=nbrs.did_buffer_overflow != 0, worst=worst, worst_position=position[worst],
             probes=probes.evaluate(position, p, jnp.where(live(state), kind, DUMMY), params.gravity, rho),
             converted=jnp.asarray(0), out_of_slots=jnp.asarray(False),

@@ -70,3 +70,30 @@ def test_gradient_through_the_solve_matches_the_adjoint(system):
     g = jax.grad(loss)(2.0)
     fd = (loss(2.0 + 1e-3) - loss(2.0 - 1e-3)) / 2e-3
     assert float(g) == pytest.approx(float(fd), rel=1e-6)
+
+
+def test_default_tolerance_keeps_dam_break_pressure_within_a_thousandth_of_rho_g_h():
+    """The default PCG tolerance is chosen for the pressure it leaves (benchmarks/ppe_tolerance.py): on a flowing
+    dam-break state the pressure stopped there is within 1e-3 rho g H of a solve to 1e-11, in fewer iterations."""
+    from mpsjax.config import PressureConfig
+    from mpsjax.simulate import run
+    from mpsjax.step import make_substages
+
+    case = {"case": "mini", "particle_spacing": 0.01, "reference_height": 0.24,
+            "tank": {"length": 0.4, "height": 0.4}, "fluid": {"blocks": [[0, 0, 0.12, 0.24]]},
+            "time": {"dt": 5e-4, "end": 0.15, "output_every": 0.05},
+            "probes": {"pressure": [{"name": "P1", "position": [0.4, 0.005]}]}}
+    state = run(load_config(case)).state  # the column has hit the far wall
+    solved = {}
+    for tol in (PressureConfig().tolerance, 1e-11):
+        model, _, params = build_model(load_config(case, [f"pressure.tolerance={tol!r}"]))
+        st = make_substages(model)
+        nbrs = model.search.allocate(state.position)
+        pred = st.predict(state, nbrs, params)
+        prob = st.prepare(state, pred, model.search.allocate(pred.r_star), params)
+        solved[tol] = st.solve(state, prob)
+    (p, info), (p_ref, info_ref) = solved.values()
+    rho_g_h = 997.0 * 9.81 * 0.24
+    assert bool(info.converged) and int(info.iterations) < int(info_ref.iterations)
+    assert float(jnp.max(jnp.abs(p_ref))) > 0.5 * rho_g_h
+    assert float(jnp.max(jnp.abs(p - p_ref))) <= 1e-3 * rho_g_h

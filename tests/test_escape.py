@@ -1,0 +1,70 @@
+"""tank.on_escape: a particle thrown out of the top is removed and counted; one leaving through a wall stops."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mpsjax  # noqa: F401
+from mpsjax.config import ConfigError, load_config
+from mpsjax.model import build_model
+from mpsjax.step import make_chunk
+
+CASE = {"case": "splash", "particle_spacing": 0.02, "reference_height": 0.1,
+        "tank": {"length": 0.2, "height": 0.2}, "fluid": {"blocks": [[0, 0, 0.2, 0.1]]},
+        "time": {"dt": 1e-3, "end": 0.04, "output_every": 0.02}, "probes": {"pressure": []}}
+
+
+def _launch(on_escape: str, velocity, steps: int = 40, shift=(0.0, 0.0)):
+    """Run `steps` steps with the top fluid particle in the middle given `velocity` (m/s) and moved by `shift`
+    (m) at the start."""
+    model, state, params = build_model(load_config(CASE, [f"tank.on_escape={on_escape}"]))
+    fluid = np.asarray(model.kind) == 0
+    pos = np.asarray(state.position)
+    top = np.where(fluid & (pos[:, 1] == pos[fluid, 1].max()))[0]
+    i = int(top[np.argmin(np.abs(pos[top, 0] - 0.1))])
+    state = dataclasses.replace(state, position=state.position.at[i].add(jnp.asarray(shift)),
+                                velocity=state.velocity.at[i].set(jnp.asarray(velocity)))
+    nbrs = model.search.allocate(state.position)
+    final, _, diags = jax.jit(make_chunk(model, steps))(state, nbrs, params)
+    return model, i, final, diags
+
+
+def test_particle_thrown_out_of_the_top_is_removed_once_and_the_run_goes_on():
+    model, i, final, d = _launch("remove", [0.0, 40.0])  # 0.04 m/s per step: out of the 0.3 m box in ~10 steps
+    assert int(jnp.sum(d.removed)) == 1 and int(jnp.sum(d.escaped)) == 0
+    assert bool(jnp.all(d.finite))
+    assert not bool(final.active[i]) and int(jnp.sum(final.active)) == model.n_particles - 1
+    assert float(final.position[i, 1]) > model.upper[1] and float(jnp.abs(final.velocity[i]).max()) == 0.0
+    # the rest of the water is unaffected by the parked particle: it stays inside the box
+    others = np.asarray(final.position)[np.arange(model.n_particles) != i]
+    assert np.all(others[:, 1] < model.upper[1])
+
+
+def test_default_stop_counts_the_same_particle_as_escaped():
+    _, _, _, d = _launch("stop", [0.0, 40.0])
+    assert int(jnp.sum(d.escaped)) >= 1 and int(jnp.sum(d.removed)) == 0
+
+
+def test_particle_leaving_through_a_wall_is_never_removed():
+    model, i, final, d = _launch("remove", [1.0, 0.0], steps=2, shift=(0.5, 0.0))  # beyond the right wall
+    assert float(final.position[i, 0]) > model.upper[0]
+    assert int(d.escaped[0]) == 1 and int(jnp.sum(d.removed)) == 0
+
+
+def test_remove_is_recorded_in_the_result_file(tmp_path):
+    from mpsjax.io import read_result
+    from mpsjax.simulate import run
+
+    run(load_config(CASE, ["tank.on_escape=remove"]), out_dir=tmp_path)
+    res = read_result(tmp_path / "result.h5")
+    assert res.status == "completed"
+    assert res.diagnostics["removed"].shape == res.diagnostics["time"].shape
+    assert int(res.diagnostics["removed"].sum()) == 0  # still water: nothing thrown out
+
+
+def test_remove_with_multiresolution_is_rejected():
+    with pytest.raises(ConfigError, match="tank.on_escape"):
+        load_config(CASE, ["tank.on_escape=remove", "multires.enabled=true", "multires.fine_region=[0,0,0.08,0.2]"])
