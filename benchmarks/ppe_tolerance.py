@@ -15,25 +15,13 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import time
 from datetime import date
 from pathlib import Path
 
 import numpy as np
+from run import _timeit  # benchmarks/run.py: median wall time of a compiled call (this script's directory)
 
 REFERENCE_TOL = 1e-11
-
-
-def _median_time(fn, *args, repeat: int = 3) -> float:
-    import jax
-
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
 
 
 def main() -> None:
@@ -98,7 +86,7 @@ def main() -> None:
             rows.append({
                 "time": float(snap["time"]), "tol": tol, "iterations": int(info.iterations),
                 "residual": float(info.residual), "reference_iterations": int(info_ref.iterations),
-                "solve_s": _median_time(solve, state, prob),
+                "solve_s": _timeit(solve, state, prob, repeat=3),
                 "max_dp_over_rho_g_H": float(dp.max()) / p_scale,
                 "rms_dp_over_rho_g_H": float(np.sqrt(np.mean(dp**2))) / p_scale,
                 "max_probe_dp_over_rho_g_H": max(probe_err, default=float("nan")),
