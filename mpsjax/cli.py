@@ -71,8 +71,9 @@ def _cmd_run(args) -> int:
     print(f"mpsjax: done in {time.perf_counter() - t0:.1f} s ({res.model.n_particles} particles, "
           f"{len(d['time'])} steps, mean PPE iterations {d['ppe_iterations'].mean():.1f}, "
           f"max residual {d['ppe_residual'].max():.1e}, neighbour re-allocations {res.reallocations})")
-    if int(d["removed"].sum()):
-        print(f"mpsjax: removed {int(d['removed'].sum())} fluid particle(s) thrown out of the top of the domain "
+    removed = int(d["removed"].sum())
+    if removed:
+        print(f"mpsjax: removed {removed} fluid particle(s) thrown out of the top of the domain "
               f"(tank.on_escape = remove; per step in /diagnostics/removed)")
     print(f"mpsjax: wrote {out}/result.h5 and {out}/result.xmf")
     return 0
