@@ -1,10 +1,12 @@
-"""Wall time of a 4-member sweep run as one batched computation against the same members run one by one
-(each `simulate.run` compiles its own step, as separate `mpsjax run` calls would), in one process.
+"""Wall time of a 4-member sweep run as one batched computation, in each batched form (`--forms`, default
+`map,vmap`), against the same members run one by one (each `simulate.run` compiles its own step, as separate
+`mpsjax run` calls would), in one process.
 
     python benchmarks/sweep_batching.py --out benchmarks/results
     python benchmarks/sweep_batching.py --case lobovsky --l0 0.01 --end 0.1 --out benchmarks/results
 
-Writes DIR/sweep_batching_<case>.json with both wall times, their ratio and the largest probe difference.
+Writes DIR/sweep_batching_<case>.json with the wall times, the ratios batched/sequential and the largest probe
+difference of each form from the runs one by one.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ def main() -> None:
     ap.add_argument("--l0", type=float, default=0.01)
     ap.add_argument("--end", type=float, default=None)
     ap.add_argument("--keys", default=",".join(SWEEPS), help="comma-separated swept keys")
+    ap.add_argument("--forms", default="map,vmap", help="batched forms to time (sweep's `vectorize`)")
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
     base = MINI if args.case == "mini" else None
@@ -48,18 +51,21 @@ def main() -> None:
               "cpus": os.cpu_count(), "case": args.case, "overrides": over, "sweeps": []}
     for key in args.keys.split(","):
         values = SWEEPS[key]
-        t0 = time.perf_counter()
-        res = sweep(base, key, values, overrides=over)
-        t_batched = time.perf_counter() - t0
+        batched = {}
+        for form in args.forms.split(","):
+            t0 = time.perf_counter()
+            batched[form] = (sweep(base, key, values, overrides=over, vectorize=form), time.perf_counter() - t0)
         t0 = time.perf_counter()
         singles = [run(load_config(base, [*over, f"{key}={v}"])) for v in values]
         t_seq = time.perf_counter() - t0
-        pairs = zip(res.members, singles, strict=True)
-        diff = max(float(np.max(np.abs(m.probes["P1"] - s.probes["P1"]))) for m, s in pairs)
         peak = max(float(np.max(np.abs(s.probes["P1"]))) for s in singles)
-        row = {"key": key, "values": values, "n_particles": res.members[0].n_particles,
-               "steps": [len(s.diagnostics["time"]) for s in singles], "batched_s": t_batched,
-               "sequential_s": t_seq, "ratio": t_batched / t_seq, "max_probe_diff_pa": diff, "probe_peak_pa": peak}
+        row = {"key": key, "values": values, "n_particles": singles[0].model.n_particles,
+               "steps": [len(s.diagnostics["time"]) for s in singles], "sequential_s": t_seq, "probe_peak_pa": peak}
+        for form, (res, t_b) in batched.items():
+            pairs = zip(res.members, singles, strict=True)
+            row[form] = {"batched_s": t_b, "ratio": t_b / t_seq,
+                         "max_probe_diff_pa": max(float(np.max(np.abs(m.probes["P1"] - s.probes["P1"])))
+                                                  for m, s in pairs)}
         report["sweeps"].append(row)
         print(json.dumps(row), flush=True)
     (out / f"sweep_batching_{args.case}.json").write_text(json.dumps(report, indent=2))

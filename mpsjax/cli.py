@@ -100,8 +100,10 @@ def _parse_window(text: str) -> tuple[float, float]:
 
 
 def _cmd_sweep(args) -> int:
+    import jax
+
     from mpsjax.simulate import _plan
-    from mpsjax.sweep import is_batchable, member_configs, sweep
+    from mpsjax.sweep import is_batchable, member_configs, resolve_vectorize, sweep
 
     try:
         key, values = _parse_param(args.param)
@@ -110,12 +112,13 @@ def _cmd_sweep(args) -> int:
         batchable = is_batchable(key, cfgs)
         if args.batched and not batchable:
             raise ConfigError(f"{key}: cannot be batched; only parameters that keep the particle set can")
+        form = resolve_vectorize(args.vectorize, jax.devices())
     except ConfigError as exc:
         print(f"mpsjax: invalid sweep: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else Path("out") / f"{cfgs[0].case}_sweep"
     batched = batchable and not args.sequential
-    how = ("as one batched (vmap) computation" if batched else
+    how = (f"as one batched ({form}) computation" if batched else
            "one after another (" + ("--sequential" if batchable else f"{key} changes the model") + ")")
     n_total = sum(_plan(c)[0] for c in cfgs)
     print(f"mpsjax: sweep of {key} over {', '.join(values)} ({len(values)} members, {n_total} steps in all), "
@@ -124,14 +127,15 @@ def _cmd_sweep(args) -> int:
     t0 = time.perf_counter()
     try:
         res = sweep(args.config, key, values, overrides=args.set or [], out_dir=out, progress=prog,
-                    batched=batched, probe=args.probe, window=window)
+                    batched=batched, probe=args.probe, window=window, vectorize=args.vectorize)
     except ConfigError as exc:
         prog.close()
         print(f"mpsjax: invalid sweep: {exc}", file=sys.stderr)
         return 2
     finally:
         prog.close()
-    print(f"mpsjax: done in {time.perf_counter() - t0:.1f} s ({res.mode}, {res.devices} device(s))")
+    form = f" ({res.vectorize})" if res.vectorize else ""
+    print(f"mpsjax: done in {time.perf_counter() - t0:.1f} s ({res.mode}{form}, {res.devices} device(s))")
     for m in res.members:
         sc = m.scores
         print(f"  {key}={m.value}: {m.status}, NRMSD {sc.get('nrmsd', float('nan')):.3f}, "
@@ -219,6 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     mode.add_argument("--sequential", action="store_true", help="run members one after another")
     mode.add_argument("--batched", action="store_true", help="fail unless the members can be batched")
     p_sw.add_argument("--probe", default=None, help="pressure probe scored in summary.csv (default: first with data)")
+    p_sw.add_argument("--vectorize", default="auto", choices=("auto", "vmap", "map"),
+                      help="batched form: vmap (GPU, several devices), map (one CPU device), auto (default)")
     p_sw.add_argument("--window", default="3,5", help="tau window TAU0,TAU1 of NRMSD and oscillation (default 3,5)")
     p_sw.add_argument("--quiet", action="store_true", help="no progress display")
     p_sw.set_defaults(func=_cmd_sweep)

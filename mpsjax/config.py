@@ -147,6 +147,8 @@ class MultigridConfig:
     sweeps: int = _spec(1, lo=1, hi=8, doc="damped-Jacobi sweeps before and after each coarse correction")
     omega: float = _spec(0.8, lo=0.0, hi=1.0, lo_open=True, doc="damped-Jacobi weight")
     coarsest: int = _spec(10, lo=1, hi=2000, doc="cells at most on the coarsest level (solved exactly)")
+    refresh: int = _spec(10, lo=1, hi=10000, doc="steps between rebuilds of the hierarchy (1 = every step; "
+                         "the preconditioner only: the pressure keeps the PCG tolerance)")
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ import numpy as np
 from mpsjax.config import PARAM_KEYS, Config
 from mpsjax.geometry import FLUID, build_multires_tank, build_tank
 from mpsjax.kernel import LatticeConstants, lattice_constants
-from mpsjax.multigrid import MultigridLayout, make_layout
+from mpsjax.multigrid import Hierarchy, MultigridLayout, make_layout, placeholder
 from mpsjax.multires import BorderMapping
 from mpsjax.neighbors import NeighborSearch
 from mpsjax.probes import Probes, build_probes
@@ -32,6 +32,7 @@ class ParticleState:
     time: jnp.ndarray  # () s
     step: jnp.ndarray  # () int
     active: jnp.ndarray | None = None  # (N,) bool slot in use (multiresolution: spare slots for conversions)
+    preconditioner: Hierarchy | None = None  # multigrid hierarchy kept between steps (`multigrid.refresh`)
 
 
 @jax.tree_util.register_dataclass
@@ -147,9 +148,11 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
     n = len(kind)
     if cfg.tank.on_escape == "remove":  # removed particles become inactive slots
         active = np.ones(n, bool)
+    kept = mg is not None and not mr.enabled and cfg.multigrid.refresh > 1  # else rebuilt inside every step
     state = ParticleState(position=jnp.asarray(position, dtype), velocity=jnp.zeros((n, dim), dtype),
                           pressure=jnp.zeros(n, dtype), time=jnp.asarray(0.0, dtype), step=jnp.asarray(0),
-                          active=None if active is None else jnp.asarray(active))
+                          active=None if active is None else jnp.asarray(active),
+                          preconditioner=placeholder(mg, n, dtype) if kept else None)
     return model, state, make_params(cfg, dtype)
 
 

@@ -116,18 +116,40 @@ class Hierarchy:
 
     cell: jnp.ndarray  # (N,) flat level-1 cell of each unknown particle, level-1 size for the others
     stencils: tuple  # per grid level, shape + (S,)
-    coarse_inverse: jnp.ndarray  # inverse of the coarsest level (dense, from its Cholesky factor, once per step)
+    coarse_inverse: jnp.ndarray  # inverse of the coarsest level (dense, from its Cholesky factor)
+    built: jnp.ndarray  # () int: the step it was built at (a hierarchy carried between steps ages)
+
+
+def placeholder(layout: MultigridLayout, n: int, dtype) -> Hierarchy:
+    """An empty hierarchy of the right shapes for N particles, old enough to be rebuilt at the first step."""
+    stencils = tuple(jnp.zeros(lv.shape + (len(lv.offsets),), dtype) for lv in layout.levels)
+    size = layout.levels[-1].size
+    return Hierarchy(cell=jnp.full(n, layout.levels[0].size, jnp.int32), stencils=stencils,
+                     coarse_inverse=jnp.zeros((size, size), dtype), built=jnp.asarray(-(2**30), jnp.int32))
+
+
+def refreshed(layout: MultigridLayout, hier: Hierarchy, step: jnp.ndarray, every: int, position: jnp.ndarray,
+              idx: jnp.ndarray, offdiag: jnp.ndarray, diag: jnp.ndarray, unknown: jnp.ndarray) -> Hierarchy:
+    """`hier` while it is younger than `every` steps, else a new one built from K at `step` (a real branch).
+
+    A hierarchy a few steps old is still a symmetric positive definite preconditioner (the smoothing uses the
+    current K, the coarse levels the older one) and converges as fast: PCG iterations at tolerance 1e-4 in the
+    5 mm dam break were the same rebuilding every step and every 10, 20 or 40 steps (`multigrid.refresh`)."""
+    def rebuild(_):
+        return build(layout, position, idx, offdiag, diag, unknown, built=step)
+
+    return jax.lax.cond(step - hier.built >= every, rebuild, lambda h: h, hier)
 
 
 def build(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offdiag: jnp.ndarray,
-          diag: jnp.ndarray, unknown: jnp.ndarray) -> Hierarchy:
+          diag: jnp.ndarray, unknown: jnp.ndarray, built: jnp.ndarray | int = 0) -> Hierarchy:
     """Aggregate the particle matrix K = diag - offdiag (over unknowns) into the grid hierarchy."""
     lv = layout.levels[0]
     shape = jnp.asarray(lv.shape)
     ci = jnp.clip(jnp.floor((position - jnp.asarray(layout.origin, position.dtype)) / layout.h).astype(jnp.int32),
                   0, shape - 1)
     flat = jnp.ravel_multi_index(tuple(ci.T), lv.shape, mode="clip")
-    cell = jnp.where(unknown, flat, lv.size)
+    cell = jnp.where(unknown, flat, lv.size).astype(jnp.int32)
     # stencil slot of every pair: offset of j's cell from i's cell
     r = lv.radius
     width = 2 * r + 1
@@ -159,7 +181,8 @@ def build(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offd
         inverse = jax.scipy.linalg.cho_solve((factor, True), jnp.eye(last.size, dtype=dense.dtype))
     else:
         inverse = jnp.linalg.inv(dense)
-    return Hierarchy(cell=cell, stencils=tuple(stencils), coarse_inverse=inverse)
+    return Hierarchy(cell=cell, stencils=tuple(stencils), coarse_inverse=inverse,
+                     built=jnp.asarray(built, jnp.int32))
 
 
 def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callable, diag: jnp.ndarray,

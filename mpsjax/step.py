@@ -69,6 +69,7 @@ class PressureProblem:
     surface: jnp.ndarray
     unknown: jnp.ndarray
     carrier_j: jnp.ndarray
+    preconditioner: multigrid.Hierarchy | None = None  # kept or rebuilt at this step (None: built in the solve)
 
 
 class Stages(NamedTuple):
@@ -119,15 +120,18 @@ def assemble_pressure(model: Model, rows: RowConstants, pairs, nbrs, unknown: jn
 
 
 def make_pressure_solve(model: Model) -> Callable:
-    """(K, f, x0, positions) -> (P, SolveInfo): PCG (single resolution) or GMRES (multiresolution, asymmetric K),
-    preconditioned by Jacobi or by the multigrid V-cycle built from a constant copy of K at every call."""
+    """(K, f, x0, positions[, hierarchy]) -> (P, SolveInfo): PCG (single resolution) or GMRES (multiresolution,
+    asymmetric K), preconditioned by Jacobi or by the multigrid V-cycle: on the given hierarchy, else on one built
+    from a constant copy of K at this call."""
     pc, layout = model.cfg.pressure, model.multigrid
 
-    def pressure_solve(system: ppe.PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, position: jnp.ndarray):
+    def pressure_solve(system: ppe.PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, position: jnp.ndarray,
+                       hierarchy: multigrid.Hierarchy | None = None):
         precondition = None
         if layout is not None:  # the preconditioner carries no derivative
             k = jax.lax.stop_gradient(system)
-            hier = multigrid.build(layout, jax.lax.stop_gradient(position), k.idx, k.offdiag, k.diag, k.unknown)
+            hier = (multigrid.build(layout, jax.lax.stop_gradient(position), k.idx, k.offdiag, k.diag, k.unknown)
+                    if hierarchy is None else jax.lax.stop_gradient(hierarchy))
             precondition = multigrid.make_preconditioner(layout, hier, k.matvec, k.diag, k.unknown)
         if model.multires:
             return ppe.solve_gmres(system, f, x0, pc.tolerance, model.cfg.multires.restart, pc.max_iterations,
@@ -158,6 +162,7 @@ def make_substages(model: Model) -> Stages:
     probes = model.probes
     remove_escaped = cfg.tank.on_escape == "remove"
     parking_height = float(model.upper[-1]) + 4.0 * float(model.c_lap.re)  # beyond every kernel of the domain
+    refresh = cfg.multigrid.refresh
 
     def gravity_vector(params):
         return jnp.concatenate([jnp.zeros(model.dim - 1, dtype), -params.gravity[None]])
@@ -198,14 +203,19 @@ def make_substages(model: Model) -> Stages:
             dummy_j = ps.valid & ~carrier_j
             g_dot_x = sum(gvec[a] * ps.xij[a] for a in range(model.dim))
             f = f + lap_coef * rho * jnp.sum(jnp.where(dummy_j, w_l * g_dot_x, 0.0), axis=1)
+        hier = state.preconditioner
+        if hier is not None:  # the multigrid hierarchy kept between steps, rebuilt every `refresh` steps
+            k = jax.lax.stop_gradient(system)
+            hier = multigrid.refreshed(model.multigrid, hier, state.step, refresh,
+                                       jax.lax.stop_gradient(pred.r_star), k.idx, k.offdiag, k.diag, k.unknown)
         return PressureProblem(system=system, rhs=f, pairs=ps, u_star=u_star, r_star=pred.r_star,
-                               surface=surface, unknown=unknown, carrier_j=carrier_j)
+                               surface=surface, unknown=unknown, carrier_j=carrier_j, preconditioner=hier)
 
     pressure_solve = make_pressure_solve(model)
 
     def solve(state: ParticleState, prob: PressureProblem):
         """The PPE from the previous pressure; negative pressure clamped to 0."""
-        p, info = pressure_solve(prob.system, prob.rhs, state.pressure, prob.r_star)
+        p, info = pressure_solve(prob.system, prob.rhs, state.pressure, prob.r_star, prob.preconditioner)
         p = jnp.where(prob.unknown, p, 0.0)
         if pc.clamp_negative:
             p = jnp.maximum(p, 0.0)
@@ -238,7 +248,7 @@ def make_substages(model: Model) -> Stages:
             velocity = jnp.where(removed[:, None], 0.0, velocity)
             p = jnp.where(removed, 0.0, p)
         new = ParticleState(position=position, velocity=velocity, pressure=p, time=state.time + dt,
-                            step=state.step + 1, active=active)
+                            step=state.step + 1, active=active, preconditioner=prob.preconditioner)
         bad = outside | ~jnp.all(jnp.isfinite(position), axis=1) | ~jnp.isfinite(p)
         worst = jnp.argmax(bad)
         diag = StepDiagnostics(
@@ -349,6 +359,39 @@ def make_chunk(model: Model, n_steps: int) -> Callable:
 
         (state, nbrs), diags = jax.lax.scan(body, (state, nbrs), None, length=n_steps)
         return state, nbrs, diags
+
+    return chunk
+
+
+def make_mapped_chunk(model: Model, n_steps: int) -> Callable:
+    """The batched chunk as a `lax.map` over the members instead of a `vmap`; same call and output layout.
+
+    One compiled program still runs the whole batch, but each member steps on its own: its own PCG iteration
+    count (under `vmap` every member runs until the slowest has converged), its own neighbour decision, and no
+    work at all once it is frozen (a real `cond`, where `vmap` computes frozen members and discards them). On a
+    single CPU device this is the cheaper form (`benchmarks/sweep_batching.py`); the `vmap` form is the one that
+    fills a GPU and shards over several devices.
+    """
+    step = make_step(model)
+
+    def member(args):
+        state, nbrs, params, n_active = args
+        shapes = jax.eval_shape(step, state, nbrs, params)[2]
+        blank = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+        def advance(carry):
+            st, nb, d = step(carry[0], carry[1], params)
+            return (st, nb), d
+
+        def body(carry, k):
+            return jax.lax.cond(k < n_active, advance, lambda c: (c, blank), carry)
+
+        (state, nbrs), diags = jax.lax.scan(body, (state, nbrs), jnp.arange(n_steps))
+        return state, nbrs, diags
+
+    def chunk(states, nbrs, params, n_active):
+        states, nbrs, diags = jax.lax.map(member, (states, nbrs, params, n_active))
+        return states, nbrs, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), diags)
 
     return chunk
 

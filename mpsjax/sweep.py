@@ -1,11 +1,15 @@
 """Parameter sweeps: one case for several values of one config key.
 
 Keys that only change `Params` (Δt, ρ, ν, g, c_s, γ, compressibility) keep the particle set, so the members
-run as ONE batched computation: one compiled `vmap`-ed step (`step.make_batched_chunk`), each member with its
-own state, neighbour table and parameters, the batch axis sharded over the available devices. Members advance
-in lock-step by steps, not by time: a member with a smaller Δt takes more steps and the batch shrinks (is
-re-compiled smaller) when members finish. Any other key (l0, source term, geometry) changes the model, and
-those members run one after another through `simulate.run`.
+run as ONE batched computation, each member with its own state, neighbour table and parameters, in one of two
+forms (`vectorize`):
+- `vmap`: one compiled `vmap`-ed step (`step.make_batched_chunk`), the batch axis sharded over the available
+  devices. Members advance in lock-step by steps, not by time: a member with a smaller Δt takes more steps and
+  the batch shrinks (is re-compiled smaller) when members finish. The form for GPUs and several devices.
+- `map`: the same chunk as a `lax.map` over the members (`step.make_mapped_chunk`): one compile, but each member
+  runs its own PCG iterations and frozen members cost nothing. The cheaper form on one CPU device.
+`auto` (default) takes `map` on a single CPU device and `vmap` otherwise. Any other key (l0, source term,
+geometry) changes the model, and those members run one after another through `simulate.run`.
 
 Output: DIR/<member>/result.h5 in the layout of `mpsjax run`, and DIR/summary.csv with one row per member.
 """
@@ -29,9 +33,10 @@ from mpsjax.config import PARAM_KEYS, Config, ConfigError, load_config, to_yaml
 from mpsjax.metrics import score_pressure
 from mpsjax.model import Model, Params, build_model, make_params
 from mpsjax.simulate import SimulationError, _append, _first_failure, _plan, _snapshot, open_writer, run
-from mpsjax.step import make_batched_chunk
+from mpsjax.step import make_batched_chunk, make_mapped_chunk
 
-BATCHED_KEYS = PARAM_KEYS  # config keys that only change Params: one vmapped computation
+BATCHED_KEYS = PARAM_KEYS  # config keys that only change Params: one batched computation
+VECTORIZE = ("auto", "vmap", "map")  # forms of the batched computation (module docstring)
 SUMMARY_COLUMNS = ["result", "nrmsd", "peak_cp", "peak_tau", "oscillation", "wall_s", "status", "mode",
                    "dt_over_l0", "n_particles", "steps", "ppe_iterations_mean", "nrmsd_max", "impact_tau",
                    "message"]
@@ -62,6 +67,7 @@ class SweepResult:
     summary: Path | None
     devices: int
     reallocations: int = 0  # neighbour-table re-allocations (each re-runs a chunk)
+    vectorize: str = ""  # "vmap" or "map" for a batched sweep
 
 
 def member_configs(base: Config | str | Path | dict | None, key: str, values: Sequence,
@@ -98,13 +104,14 @@ def _without(cfg: Config, section: str, name: str) -> dict:
 def sweep(base: Config | str | Path | dict | None, key: str, values: Sequence, *,
           overrides: Sequence[str] = (), out_dir: str | Path | None = None, progress: Callable | None = None,
           batched: bool | None = None, probe: str | None = None, window: tuple[float, float] = (3.0, 5.0),
-          devices: Sequence | None = None, extra_capacity: int = 0) -> SweepResult:
+          devices: Sequence | None = None, extra_capacity: int = 0, vectorize: str = "auto") -> SweepResult:
     """Run the case `base` (+ `overrides`) for every value of `key`; see the module docstring.
 
     batched: None = batched whenever the key allows it; False forces one-after-another runs.
     probe: the pressure probe scored in the summary (default: the first with reference data, else the first).
     progress(step, n_total, time, ppe_iterations, particle_steps_per_s) is called after every chunk.
     extra_capacity: slots added to (negative: removed from) the first neighbour table, as in `simulate.run`.
+    vectorize: "vmap", "map" or "auto" (see the module docstring).
     A failing member is recorded (status 'failed', its message, its result.h5 kept up to the failure) and the
     others go on; SweepResult lists them all.
     """
@@ -116,9 +123,10 @@ def sweep(base: Config | str | Path | dict | None, key: str, values: Sequence, *
     members = [SweepMember(value=v, cfg=c) for v, c in zip(values, cfgs, strict=True)]
     dirs = [None if out is None else out / f"{i:02d}_{key}={v}" for i, v in enumerate(values)]
     devices = list(jax.devices() if devices is None else devices)
+    form = resolve_vectorize(vectorize, devices)
     t0 = _time.perf_counter()
     if mode == "batched":
-        reallocations = _run_batched(members, key, dirs, progress, devices, extra_capacity)
+        reallocations = _run_batched(members, key, dirs, progress, devices, extra_capacity, form)
     else:
         reallocations = _run_sequential(members, dirs, progress, extra_capacity)
     wall = _time.perf_counter() - t0
@@ -130,7 +138,20 @@ def sweep(base: Config | str | Path | dict | None, key: str, values: Sequence, *
         summary = out / "summary.csv"
         _write_summary(summary, key, members, mode, out)
     return SweepResult(key=key, mode=mode, members=members, wall_time=wall, summary=summary,
-                       devices=len(devices) if mode == "batched" else 1, reallocations=reallocations)
+                       devices=len(devices) if mode == "batched" else 1, reallocations=reallocations,
+                       vectorize=form if mode == "batched" else "")
+
+
+def resolve_vectorize(vectorize: str, devices: Sequence) -> str:
+    """The batched form for `devices`: `auto` is `map` on a single CPU device, else `vmap`; `map` needs one device."""
+    if vectorize not in VECTORIZE:
+        raise ConfigError(f"vectorize: must be one of {', '.join(VECTORIZE)}, got {vectorize!r}")
+    if vectorize == "auto":
+        return "map" if len(devices) == 1 and devices[0].platform == "cpu" else "vmap"
+    if vectorize == "map" and len(devices) > 1:
+        raise ConfigError(f"vectorize: 'map' runs the members on one device, but {len(devices)} were given; "
+                          "use 'vmap' to shard the batch")
+    return vectorize
 
 
 def _run_sequential(members: list[SweepMember], dirs: list, progress: Callable | None,
@@ -265,7 +286,7 @@ def _steps_per_slot(slots: list[int], live: list[int], done: list[int], n_total:
 
 
 def _run_batched(members: list[SweepMember], key: str, dirs: list, progress: Callable | None,
-                 devices: list, extra_capacity: int) -> int:
+                 devices: list, extra_capacity: int, vectorize: str = "vmap") -> int:
     model, state, _ = build_model(members[0].cfg)
     for m in members:
         m.n_particles = model.n_particles
@@ -290,12 +311,14 @@ def _run_batched(members: list[SweepMember], key: str, dirs: list, progress: Cal
     t_start = _time.perf_counter()
     total_steps = sum(n_total)
     try:
+        make = make_mapped_chunk if vectorize == "map" else make_batched_chunk
         while live:
-            batch.shrink(live)
+            if vectorize == "vmap":  # a frozen member costs nothing under `map`: no re-compile
+                batch.shrink(live)
             n_active = _steps_per_slot(batch.slots, live, done, n_total, per, k_steps)
             sig = (len(batch.slots), k_steps)
             if sig not in chunks:
-                chunks[sig] = jax.jit(make_batched_chunk(model, k_steps))
+                chunks[sig] = jax.jit(make(model, k_steps))
             new_states, new_nbrs, diags = batch.run(chunks[sig], n_active, k_steps)
             elapsed = _time.perf_counter() - t_start
             host = jax.device_get(vars(diags))

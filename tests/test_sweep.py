@@ -1,4 +1,5 @@
-"""Sweeps: a batched Δt sweep equals the members run one by one; sharded equals unsharded; l0 runs in sequence."""
+"""Sweeps: a batched Δt sweep (vmap and map forms) equals the members run one by one; sharded equals unsharded;
+l0 runs in sequence."""
 
 import csv
 import json
@@ -6,6 +7,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -14,7 +16,7 @@ import mpsjax  # noqa: F401
 from mpsjax.config import ConfigError, load_config
 from mpsjax.io import read_result
 from mpsjax.simulate import run
-from mpsjax.sweep import SUMMARY_COLUMNS, sweep
+from mpsjax.sweep import SUMMARY_COLUMNS, resolve_vectorize, sweep
 
 # a small dam break: 0.12 x 0.24 m column in a 0.4 m tank, the far-wall sensor is hit at t ~ 0.2 s
 BASE = {"case": "mini_dam", "particle_spacing": 0.01, "reference_height": 0.24,
@@ -25,18 +27,23 @@ BASE = {"case": "mini_dam", "particle_spacing": 0.01, "reference_height": 0.24,
 DTS = [2.5e-4, 4e-4, 5e-4, 1e-3]
 
 
+@pytest.fixture(scope="module", params=["map", "vmap"])
+def dt_sweep(request, tmp_path_factory):
+    out = tmp_path_factory.mktemp(f"sweep_{request.param}")
+    return out, sweep(BASE, "time.dt", DTS, out_dir=out, vectorize=request.param)
+
+
 @pytest.fixture(scope="module")
-def dt_sweep(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sweep")
-    return out, sweep(BASE, "time.dt", DTS, out_dir=out)
+def singles(tmp_path_factory):
+    out = tmp_path_factory.mktemp("singles")
+    return [run(load_config(BASE, [f"time.dt={dt}"]), out / f"{dt}") for dt in DTS]
 
 
-def test_batched_dt_sweep_matches_runs_one_by_one(dt_sweep, tmp_path):
+def test_batched_dt_sweep_matches_runs_one_by_one(dt_sweep, singles):
     out, res = dt_sweep
-    assert res.mode == "batched"
+    assert res.mode == "batched" and res.vectorize in ("map", "vmap")
     assert [m.status for m in res.members] == ["completed"] * len(DTS)
-    for m, dt in zip(res.members, DTS, strict=True):
-        single = run(load_config(BASE, [f"time.dt={dt}"]), tmp_path / f"{dt}")
+    for m, dt, single in zip(res.members, DTS, singles, strict=True):
         n = len(single.diagnostics["time"])
         assert n == int(round(0.25 / dt)) and len(m.diagnostics["time"]) == n  # smaller dt, more steps
         np.testing.assert_allclose(m.diagnostics["time"], single.diagnostics["time"], rtol=1e-12)
@@ -49,6 +56,22 @@ def test_batched_dt_sweep_matches_runs_one_by_one(dt_sweep, tmp_path):
         assert set(rb.probes) == set(rs.probes) and set(rb.diagnostics) == set(rs.diagnostics)
         np.testing.assert_allclose(rb.snapshot_times, rs.snapshot_times, rtol=1e-12)
         assert rb.attrs["dt"] == dt
+        # each member reports its own PCG iterations, step by step, in both forms (not the batch's largest);
+        # under vmap the last bits differ, so a step may end one iteration apart
+        d_it = np.abs(m.diagnostics["ppe_iterations"] - single.diagnostics["ppe_iterations"])
+        assert d_it.max() <= 1 and np.mean(d_it > 0) <= 0.01
+
+
+def test_auto_form_is_map_on_one_cpu_device_and_vmap_otherwise():
+    cpu, gpu = SimpleNamespace(platform="cpu"), SimpleNamespace(platform="gpu")
+    assert resolve_vectorize("auto", [cpu]) == "map"
+    assert resolve_vectorize("auto", [cpu, cpu]) == "vmap"
+    assert resolve_vectorize("auto", [gpu]) == "vmap"
+    assert resolve_vectorize("vmap", [cpu]) == "vmap"
+    with pytest.raises(ConfigError, match="vectorize.*one device"):
+        resolve_vectorize("map", [cpu, cpu])
+    with pytest.raises(ConfigError, match="vectorize: must be one of auto, vmap, map"):
+        resolve_vectorize("pmap", [cpu])
 
 
 def test_summary_has_one_row_per_member_with_scores(dt_sweep):
@@ -135,7 +158,8 @@ SHARDED = textwrap.dedent("""
     assert len(jax.devices()) == 2, jax.devices()
     vals = [1.5, 2.0, 3.0]  # 3 members on 2 devices: the batch is padded to 4
     sharded = sweep(base, "pressure.c_s", vals)
-    plain = sweep(base, "pressure.c_s", vals, devices=jax.devices()[:1])
+    plain = sweep(base, "pressure.c_s", vals, devices=jax.devices()[:1], vectorize="vmap")
+    assert sharded.vectorize == "vmap", sharded.vectorize
     print(json.dumps({"devices": [sharded.devices, plain.devices],
                       "diff": [float(np.max(np.abs(a.probes["P"] - b.probes["P"])))
                                for a, b in zip(sharded.members, plain.members)],
