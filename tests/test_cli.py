@@ -203,13 +203,14 @@ def test_failed_run_keeps_a_readable_result(failed_run):
     assert not (out / "result.xmf.tmp").exists()
 
 
-def test_sweep_command_writes_a_summary_row_per_member(tmp_path, capsys):
+@pytest.mark.parametrize("form,shown", [(None, "map"), ("vmap", "vmap")])  # auto is map on one CPU device
+def test_sweep_command_writes_a_summary_row_per_member(form, shown, tmp_path, capsys):
     out = tmp_path / "sweep"
     rc = main(["sweep", str(HYDROSTATIC), "--param", "pressure.c_s=1.5,3", *_sets(TINY), "--out", str(out),
-               "--quiet"])
+               "--quiet", *([] if form is None else ["--vectorize", form])])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "as one batched (vmap) computation" in text
+    assert f"as one batched ({shown}) computation" in text and f"(batched ({shown})," in text
     rows = (out / "summary.csv").read_text().splitlines()
     assert rows[0].startswith("pressure.c_s,result,nrmsd,peak_cp,peak_tau,oscillation,wall_s")
     assert len(rows) == 3 and rows[1].startswith("1.5,00_pressure.c_s=1.5/result.h5,")
