@@ -24,14 +24,15 @@ pressure:
   c_s: 2.0                     # propagation speed of P-PND / P-PND-DF, m/s
   gamma: 0.01                  # relaxation coefficient of O-PND / O-PND-DF
   gradient: corrected          # minimum-pressure gradient with a corrective matrix | minimum | plain
-  tolerance: 1.0e-6            # PCG relative residual
+  tolerance: 1.0e-4            # relative residual, as in the single-resolution case (GMRES here)
   preconditioner: multigrid    # multigrid (cell-aggregation V-cycle) | jacobi, here for GMRES
 multires:
   enabled: true
   fine_region: [1.21, -.inf, .inf, .inf]   # fine where x > 1.21 m (a half-plane), coarse elsewhere
-  spare: 1.0                   # spare fluid slots per resolution (the fine side starts dry and fills)
+  spare: 0.5                   # spare fluid slots per resolution: the fine side starts dry and holds ~3 000 fine particles at 1 s
   max_conversions: 64          # resolution changes of each kind per step at most
   restart: 10                  # GMRES restart length
+  keep_map: true               # keep the border map while particles moved < skin/2 (false: rebuild every step)
 probes:
   pressure:                    # Lobovsky's sensors on the far wall x = 1.61 m; P1 has experimental data
     - {name: P1, position: [1.61, 0.003], reference: lobovsky2014_H300_sensor1.csv}

@@ -3,7 +3,7 @@
 A tank 120 m long and 10 m high filled to 8 m, at rest. Setups: all coarse (2 l0), all fine (l0), and fine on the
 left 25 / 50 / 75 % of the tank (coarse elsewhere, border map + GMRES). Mean wall time per step over `--steps`
 steps after a warm-up step (compilation), from rest as in the report. Then all fine (CG) against 75 % coarse for
-several sizes. Same solver settings for all (multigrid preconditioner, tolerance 1e-6); the multiresolution
+several sizes. Same solver settings for all (multigrid preconditioner, the default tolerance 1e-4); the multiresolution
 models carry 2 % spare slots (`multires.spare`), since nothing crosses the border here. Writes
 DIR/multires_perf.json and DIR/multires_perf.png.
 

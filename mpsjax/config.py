@@ -139,6 +139,8 @@ class MultiresConfig:
                                                            "(the rest wait a step)")
     restart: int = _spec(10, lo=2, hi=500, doc="GMRES restart length; iterations are counted in whole restart cycles "
                                               "(the multiresolution PPE is asymmetric)")
+    keep_map: bool = _spec(True, doc="keep the border map while particles moved less than half the skin, as a "
+                                     "neighbour table (false: rebuild it at every step, as before 2026-12-14)")
 
 
 @dataclass(frozen=True)

@@ -119,7 +119,7 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
     upper[1] = max(upper[1], cfg.tank.height) + 0.5 * cfg.tank.height  # room above the walls for splashes
     scale = park = None
     active = None
-    if mr.enabled:  # border map rebuilt every step; the asymmetric PPE is solved by GMRES
+    if mr.enabled:  # border map kept while moves < skin/2; the asymmetric PPE is solved by GMRES
         park = np.asarray(lower, np.float64) - 0.25 * l0  # spare slots wait below the tank's corner
         position = np.concatenate([position[:n_fine], np.tile(park, (spare_f, 1)), position[n_fine:],
                                    np.tile(park, (spare_c, 1))])
@@ -129,7 +129,8 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
                                  np.ones(len(kind) - n_fine - spare_f - spare_c, bool), np.zeros(spare_c, bool)])
         n_fine += spare_f
         search = BorderMapping.create(lower, upper, lo, hi, l0, n_fine, len(kind), re_max=k.re_lap,
-                                      skin=cfg.neighbors.skin, capacity_multiplier=cfg.neighbors.capacity_multiplier)
+                                      skin=cfg.neighbors.skin, capacity_multiplier=cfg.neighbors.capacity_multiplier,
+                                      keep=mr.keep_map)
         scale = search.scale
     else:
         search = NeighborSearch.create(lower, upper, cutoff=c_lap.re, skin=cfg.neighbors.skin * l0,
@@ -148,7 +149,7 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
     n = len(kind)
     if cfg.tank.on_escape == "remove":  # removed particles become inactive slots
         active = np.ones(n, bool)
-    kept = mg is not None and not mr.enabled and cfg.multigrid.refresh > 1  # else rebuilt inside every step
+    kept = mg is not None and cfg.multigrid.refresh > 1  # else rebuilt inside every step
     state = ParticleState(position=jnp.asarray(position, dtype), velocity=jnp.zeros((n, dim), dtype),
                           pressure=jnp.zeros(n, dtype), time=jnp.asarray(0.0, dtype), step=jnp.asarray(0),
                           active=None if active is None else jnp.asarray(active),

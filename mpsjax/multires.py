@@ -12,9 +12,10 @@ The triangulation is jittable: candidate edges are reference pairs closer than 1
 dropped when a shorter candidate edge crosses it (ties broken by particle index). On a lattice this keeps the axis
 edges and one diagonal per cell, which is a triangulation; on a perturbed one it keeps the shorter diagonal.
 The lattices must be aligned: coarse particles sit on fine-lattice nodes (see `geometry.build_multires_tank`).
-Every map is rebuilt at every step from the positions (fixed capacities, an overflow flag, host re-allocation),
-and it is made continuous in time where the report leaves it open, because every flip of the map is a jump in
-some particle's neighbourhood (a one-step pressure spike in still water):
+The map is built with a skin, as a neighbour table is, and kept while every particle moved less than half of it
+and no particle changed resolution (fixed capacities, an overflow flag, host re-allocation). It is made
+continuous in time where the report leaves it open, because every flip of the map is a jump in some particle's
+neighbourhood (a one-step pressure spike in still water):
 - sticky: each rebuild prefers the last step's representatives and triangle edges (STICKY_SIMPLIFY, STICKY_EDGE);
 - strays: a fine particle that crossed the border and waits to merge keeps representing its block, and a
   fictitious particle fades out smoothly (`fictitious_fade`) as a real fine particle comes onto its site.
@@ -53,7 +54,10 @@ class MappedTable:
     fictitious: jnp.ndarray  # (F,) bool: slot in use
     simplified: jnp.ndarray  # (N,) bool: fine particle seen by coarse rows
     did_buffer_overflow: jnp.ndarray  # bool
-    caps: tuple  # static: (cell_fine, cell_coarse, width_fine, width_coarse, band, fictitious, fict_per_row)
+    reference_position: jnp.ndarray  # (N, d) positions the map was built at (search-box coordinates)
+    reference_active: jnp.ndarray  # (N,) slots in use when it was built (a conversion forces a rebuild)
+    caps: tuple  # static: (cell_fine, cell_coarse, width_fine, width_coarse, band, fictitious, fict_per_row,
+    #                       fict_rows: fine rows with a fictitious neighbour)
 
     def set(self, **changes) -> MappedTable:
         return dataclasses.replace(self, **changes)
@@ -62,9 +66,14 @@ class MappedTable:
     def fict_per_row(self) -> int:
         return self.caps[6]
 
+    @property
+    def fict_rows(self) -> int:
+        return self.caps[7]
+
 
 jax.tree_util.register_dataclass(MappedTable, data_fields=["idx", "parents", "fictitious", "simplified",
-                                                           "did_buffer_overflow"], meta_fields=["caps"])
+                                                           "did_buffer_overflow", "reference_position",
+                                                           "reference_active"], meta_fields=["caps"])
 
 
 def _box_distances(x: jnp.ndarray, lo: jnp.ndarray, hi: jnp.ndarray):
@@ -102,11 +111,13 @@ class BorderMapping:
     grid_coarse: CellGrid
     capacity_multiplier: float
     cutoff: float  # largest operator radius (coarse), for callers that read it
+    skin: float  # extra radius of the fine rows, m (coarse rows: twice); the map is kept while moves < skin/2
+    keep: bool = True  # keep the map between rebuilds (False: rebuild at every step)
 
     @classmethod
     def create(cls, lower: np.ndarray, upper: np.ndarray, lo: np.ndarray, hi: np.ndarray, l_fine: float,
                n_fine: int, n_particles: int, re_max: float, skin: float,
-               capacity_multiplier: float) -> BorderMapping:
+               capacity_multiplier: float, keep: bool = True) -> BorderMapping:
         """`re_max` and `skin` in fine spacings; the coarse rows use twice both."""
         rf = (re_max + skin) * l_fine
         rc = 2 * rf
@@ -118,7 +129,7 @@ class BorderMapping:
                    l_fine=l_fine, n_fine=n_fine, n_particles=n_particles, radius_fine=rf, radius_coarse=rc,
                    band_fine=rc + lc, band_coarse=rf + lc, grid_fine=CellGrid.over(box, rf),
                    grid_coarse=CellGrid.over(box, rc), capacity_multiplier=capacity_multiplier,
-                   cutoff=re_max * 2 * l_fine)
+                   cutoff=re_max * 2 * l_fine, skin=skin * l_fine, keep=keep)
 
     @property
     def level(self) -> np.ndarray:
@@ -261,7 +272,7 @@ class BorderMapping:
 
     def _map(self, x: jnp.ndarray, caps: tuple, active: jnp.ndarray | None = None,
              previous: MappedTable | None = None):
-        cell_f, cell_c, width_f, width_c, band_cap, fict_cap, fict_row = caps
+        cell_f, cell_c, width_f, width_c, band_cap, fict_cap, fict_row, fict_rows = caps
         n, nf = x.shape[0], self.n_fine
         act = jnp.ones(n, bool) if active is None else active
         simplified = self.simplify(x, act, None if previous is None else previous.simplified)
@@ -283,10 +294,12 @@ class BorderMapping:
         idx_c = jnp.where(idx_c >= n, m, idx_c)
         idx_c = jnp.pad(idx_c, ((0, 0), (0, width - width_c)), constant_values=m)
         idx = jnp.concatenate([idx_f, idx_c])
-        per_row = jnp.max(jnp.sum((idx >= n) & (idx < m), axis=1))
-        over = over_c | over_r | over_f | (per_row > fict_row)
+        n_fict = jnp.sum((idx >= n) & (idx < m), axis=1)
+        per_row, rows = jnp.max(n_fict), jnp.sum(n_fict > 0)
+        over = over_c | over_r | over_f | (per_row > fict_row) | (rows > fict_rows)
         return MappedTable(idx=idx, parents=parents, fictitious=used, simplified=simplified,
-                           did_buffer_overflow=over, caps=caps), per_row
+                           did_buffer_overflow=over, reference_position=x, reference_active=act,
+                           caps=caps), (per_row, rows)
 
     # ---- NeighborSearch interface -------------------------------------------------------------------------
 
@@ -315,28 +328,44 @@ class BorderMapping:
                      int(np.sum((d_site > 0) & (d_site < self.band_coarse))))
         band = max(8, int(np.ceil(n_band * mult)) + extra)
         fict = 4 * band
-        probe_caps = (cell_f, cell_c, cell_f * 9, cell_c * 9, band, fict, fict)
-        probe, _ = self._map(x, probe_caps, jnp.asarray(act), previous)
+        probe_caps = (cell_f, cell_c, cell_f * 9, cell_c * 9, band, fict, fict, self.n_fine)
+        probe, (_, n_rows) = self._map(x, probe_caps, jnp.asarray(act), previous)
         m = x.shape[0] + fict
         filled = np.asarray(probe.idx < m)
         nf = self.n_fine
         dens_f = int(filled[:nf].sum(axis=1).max()) if nf else 1
         dens_c = int(filled[nf:].sum(axis=1).max()) if nf < len(filled) else 1
         fict_row = int(np.asarray((probe.idx >= x.shape[0]) & (probe.idx < m)).sum(axis=1).max())
+        # rows with a fictitious neighbour: as many as the band has coarse sites within a fine radius (x 4 fine
+        # rows per coarse site), so that fluid filling the band later still fits
+        rows_cap = max(int(n_rows), int(np.sum((d_site > 0) & (d_site < self.band_coarse))) * 4)
         caps = (cell_f, cell_c, int(dens_f * mult) + extra, int(dens_c * mult) + extra, band, fict,
-                max(1, int(fict_row * mult) + extra))
+                max(1, int(fict_row * mult) + extra), min(max(1, nf), max(8, int(rows_cap * mult) + extra)))
         table, _ = self._map(x, caps, jnp.asarray(act), previous)
         return table
 
     def update(self, position: jnp.ndarray, table: MappedTable, active: jnp.ndarray | None = None) -> MappedTable:
-        """Rebuild the map at `position` (every step: the map follows the particles), keeping the capacities;
-        the simplification and the triangulation stick to `table`'s where they are still valid."""
-        x = position - jnp.asarray(self.origin, position.dtype)
-        new, _ = self._map(x, table.caps, active, previous=table)
-        return new.set(did_buffer_overflow=new.did_buffer_overflow | table.did_buffer_overflow)
+        """The map at `position`, keeping the capacities: `table` itself while every particle moved less than
+        skin/2 since it was built and no slot changed use (a conversion), else rebuilt (jittable, a real branch).
 
-    def rebuild(self, position: jnp.ndarray, table: MappedTable) -> MappedTable:
-        return self.update(position, table)
+        Between rebuilds the representatives and the triangle edges stay as they are (the pair geometry, the
+        fictitious positions and their fade follow the particles every step); a rebuild sticks to `table`'s
+        simplification and triangulation where they are still valid."""
+        x = position - jnp.asarray(self.origin, position.dtype)
+        act = jnp.ones(x.shape[0], bool) if active is None else active
+        moved = jnp.max(jnp.sum((x - table.reference_position) ** 2, axis=1))
+        stale = ~(moved < (0.5 * self.skin) ** 2) | jnp.any(act != table.reference_active) | (not self.keep)
+
+        def rebuild(t):
+            new, _ = self._map(x, t.caps, act, previous=t)
+            return new.set(did_buffer_overflow=new.did_buffer_overflow | t.did_buffer_overflow)
+
+        return jax.lax.cond(stale, rebuild, lambda t: t, table)
+
+    def rebuild(self, position: jnp.ndarray, table: MappedTable, active: jnp.ndarray | None = None) -> MappedTable:
+        """Rebuild the map at `position` unconditionally (sticking to `table`), keeping its capacities."""
+        forced = table.set(reference_position=jnp.full_like(table.reference_position, jnp.inf))
+        return self.update(position, forced, active)
 
     def update_batch(self, position, table, active):
         raise NotImplementedError("multires: batched sweeps over a multiresolution model are not supported yet")
@@ -354,8 +383,12 @@ class BorderMapping:
         f_slot = (table.idx >= n) & valid
         f_slot = f_slot.at[nf:].set(False)  # only fine rows list fictitious particles
         seg = jnp.where(f_slot, table.idx - n, m - n)
-        nearest = jax.ops.segment_min(jnp.where(f_slot, r, jnp.inf).ravel(), seg.ravel(),
-                                      num_segments=m - n + 1)[: m - n]
+        # nearest real fine particle of every fictitious one, over the few rows that list fictitious particles
+        (rows,) = jnp.nonzero(jnp.any(f_slot, axis=1), size=table.fict_rows, fill_value=n)
+        r_rows = jnp.minimum(rows, n - 1)
+        f_rows = f_slot[r_rows] & (rows < n)[:, None]
+        nearest = jax.ops.segment_min(jnp.where(f_rows, r[r_rows], jnp.inf).ravel(),
+                                      jnp.where(f_rows, seg[r_rows], m - n).ravel(), num_segments=m - n + 1)[: m - n]
         fade = fictitious_fade(nearest / self.l_fine)
         factor = jnp.where(f_slot, jnp.concatenate([fade, jnp.ones(1, r.dtype)])[seg], 1.0)
         return Pairs(idx=table.idx, valid=valid, xij=xij, r=r, parents=table.parents, factor=factor)
@@ -462,26 +495,48 @@ def convert(mapping: BorderMapping, fluid_slot: np.ndarray, position: jnp.ndarra
                       merged=jnp.sum(ok_g), split=jnp.sum(ok_s), out_of_slots=short)
 
 
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class BorderSystem(PoissonSystem):
+    """K of a multiresolution model: the particle rows as in `PoissonSystem` (a fictitious neighbour's first
+    parent in its slot) plus, for the few fine rows with fictitious neighbours, the second parents' columns.
+
+    The second parents live in a small (R, F) block of their own instead of F extra slots in every row, so the
+    matrix-vector product costs what a single-resolution one does over the same rows."""
+
+    rows: jnp.ndarray = None  # (R,) the rows of the block (N where unused)
+    cols: jnp.ndarray = None  # (R, F) second-parent columns (N where unused)
+    vals: jnp.ndarray = None  # (R, F) their entries
+
+    def matvec(self, x: jnp.ndarray) -> jnp.ndarray:
+        extra = jnp.sum(self.vals * gather(x, self.cols), axis=1)
+        return super().matvec(x) - jnp.zeros_like(x).at[self.rows].add(extra, mode="drop")
+
+
 def assemble(pairs: Pairs, w_lap: jnp.ndarray, coef: jnp.ndarray, unknown: jnp.ndarray, counts: jnp.ndarray,
-             shift: jnp.ndarray, fict_per_row: int) -> PoissonSystem:
+             shift: jnp.ndarray, fict_per_row: int, fict_rows: int) -> BorderSystem:
     """The asymmetric multiresolution K over the real unknowns (report Part 2, "Pressure calculation").
 
     A fictitious neighbour f of row i enters as  coef_i w_if (P_f - P_i)  with P_f = (P_a + P_b)/2, so its entry
-    goes half to each parent's column (the second half into extra slots packed per row); `counts` marks the
-    neighbours that enter the diagonal, as in `ppe.assemble`.
+    goes half to each parent's column: P_a's half in the slot of f, P_b's into the border block (at most
+    `fict_rows` rows, `fict_per_row` entries each); `counts` marks the neighbours that enter the diagonal, as in
+    `ppe.assemble`.
     """
     n = unknown.shape[0]
     idx = pairs.idx
     fict = (idx >= n) & pairs.valid
     f = jnp.clip(idx - n, 0, pairs.parents.shape[0] - 1)
     pa = jnp.where(fict, pairs.parents[f, 0], jnp.minimum(idx, n))
-    pb = jnp.where(fict, pairs.parents[f, 1], n)
     a_w = coef[:, None] * w_lap
     unk_p = jnp.concatenate([unknown, jnp.zeros(1, bool)])
     half = jnp.where(fict, 0.5, 1.0)
     off_a = jnp.where(unknown[:, None] & unk_p[pa], half * a_w, 0.0)
-    off_b = jnp.where(unknown[:, None] & unk_p[pb] & fict, 0.5 * a_w, 0.0)
-    (col_b, val_b), _ = compact_rows(fict, fict_per_row, pb, off_b, fill=(n, 0.0))
+    (rows,) = jnp.nonzero(jnp.any(fict, axis=1), size=fict_rows, fill_value=n)
+    r = jnp.minimum(rows, n - 1)
+    used = (rows < n)[:, None]
+    fict_r = fict[r] & used
+    pb = jnp.where(fict_r, pairs.parents[f[r], 1], n)
+    off_b = jnp.where(unknown[r][:, None] & unk_p[pb] & fict_r, 0.5 * a_w[r], 0.0)
+    (col_b, val_b), _ = compact_rows(fict_r, fict_per_row, pb, off_b, fill=(n, 0.0))
     diag = jnp.where(unknown, jnp.sum(jnp.where(counts, a_w, 0.0), axis=1) + shift, 1.0)
-    return PoissonSystem(idx=jnp.concatenate([pa, col_b], axis=1), offdiag=jnp.concatenate([off_a, val_b], axis=1),
-                         diag=diag, unknown=unknown)
+    return BorderSystem(idx=pa, offdiag=off_a, diag=diag, unknown=unknown, rows=rows, cols=col_b, vals=val_b)

@@ -113,7 +113,8 @@ def assemble_pressure(model: Model, rows: RowConstants, pairs, nbrs, unknown: jn
     w_l = pairs.weight(rows.re_lap)
     w_pp = jnp.where(carrier_j, w_l, 0.0)
     if model.multires:
-        system = multires.assemble(pairs, w_pp, rows.lap_coef, unknown, carrier_j, shift, nbrs.fict_per_row)
+        system = multires.assemble(pairs, w_pp, rows.lap_coef, unknown, carrier_j, shift, nbrs.fict_per_row,
+                                   nbrs.fict_rows)
     else:
         system = ppe.assemble(pairs.idx, w_pp, rows.lap_coef, unknown, carrier_j, shift)
     return system, carrier_j, w_l
@@ -287,8 +288,9 @@ def make_step(model: Model) -> Callable:
     """One step (state, nbrs, params) -> (state, nbrs, diagnostics): predict, neighbour update at r*, project.
 
     A multiresolution model changes the resolution of the fluid particles that crossed the border right after
-    the predictor (at r*, `multires.convert`), then rebuilds its border map there and evaluates n^t through the new
-    map at r^t = r* - dt u* (converted particles included), so the PND source and the PPE see the same map.
+    the predictor (at r*, `multires.convert`), then updates its border map there and, when the map was rebuilt,
+    evaluates n^t through the new map at r^t = r* - dt u* (converted particles included), so the PND source and the
+    PPE see the same map.
     """
     predict, project = make_stages(model)
     search = model.search
@@ -298,10 +300,15 @@ def make_step(model: Model) -> Callable:
         pred = predict(state, nbrs, params)
         if model.multires:
             pred, state, count, short = _convert(model, pred, state)
+            old = nbrs
             nbrs = search.update(jax.lax.stop_gradient(pred.r_star), nbrs, state.active)
             if pred.n_t is not None:  # n^t through the map the PPE uses: a map change is no phantom compression
-                r_t = pred.r_star - params.dt * jnp.where((model.kind == FLUID)[:, None], pred.u_star, 0.0)
-                pred = dataclasses.replace(pred, n_t=number_density(search.pairs(r_t, nbrs).weight(re_n)))
+                def through_new_map(p):
+                    r_t = p.r_star - params.dt * jnp.where((model.kind == FLUID)[:, None], p.u_star, 0.0)
+                    return dataclasses.replace(p, n_t=number_density(search.pairs(r_t, nbrs).weight(re_n)))
+
+                rebuilt = jnp.any(nbrs.reference_position != old.reference_position)  # else n^t is already so
+                pred = jax.lax.cond(rebuilt, through_new_map, lambda p: p, pred)
         else:
             nbrs = search.update(jax.lax.stop_gradient(pred.r_star), nbrs)  # a constant of derivatives
         new, diag = project(state, pred, nbrs, params)

@@ -147,6 +147,66 @@ def test_a_fine_particle_that_strays_onto_a_fictitious_site_fades_that_fictitiou
     assert w_on_site / lattice_constants(2.1, 1.0).n0 > 5  # what it would have added without the fade
 
 
+def test_the_map_is_kept_while_particles_move_less_than_half_the_skin_and_rebuilt_when_more_or_on_conversion():
+    pos, nf, _ = _block()
+    mapping = BorderMapping.create(pos.min(0) - L0, pos.max(0) + L0, lo=np.array([-np.inf, -np.inf]),
+                                   hi=np.array([0.2, np.inf]), l_fine=L0, n_fine=nf, n_particles=len(pos),
+                                   re_max=3.1, skin=0.6, capacity_multiplier=1.3)
+    x = jnp.asarray(pos)
+    table = mapping.allocate(x)
+    update = jax.jit(mapping.update)
+    near = x.at[nf - 1].add(jnp.asarray([0.29 * L0, 0.0]))  # under skin/2 = 0.3 l0
+    kept = update(near, table)
+    assert np.array_equal(np.asarray(kept.reference_position), np.asarray(table.reference_position))
+    far = x.at[nf - 1].add(jnp.asarray([0.31 * L0, 0.0]))
+    moved = update(far, table)
+    np.testing.assert_allclose(np.asarray(moved.reference_position) + mapping.origin, np.asarray(far))
+    active = jnp.ones(len(pos), bool).at[len(pos) - 1].set(False)  # a slot changed use: rebuild at once
+    converted = update(near, table, active)
+    assert not np.any(np.asarray(converted.idx) == len(pos) - 1)
+    assert np.any(np.asarray(table.idx) == len(pos) - 1)
+    # the kept map's pair geometry still follows the particles, and equals the rebuilt map's
+    fresh = mapping.rebuild(near, kept)
+    np.testing.assert_allclose(_pnd(np.asarray(near), mapping, kept), _pnd(np.asarray(near), mapping, fresh),
+                               atol=1e-12)
+
+
+def test_border_matrix_vector_product_splits_every_fictitious_entry_half_and_half_between_its_parents():
+    bvp = _load("multires_bvp")
+    model, state, _ = bvp.case(0.1, True, "jacobi")
+    from mpsjax.simulate import allocate_neighbors
+    from mpsjax.step import assemble_pressure, row_constants
+
+    x = state.position
+    table = allocate_neighbors(model, state)
+    pairs = model.search.pairs(x, table)
+    n = len(model.kind)
+    unknown = jnp.asarray(model.kind != 2) & (x[:, 1] < 1.9) & state.active
+    rows = row_constants(model)
+    system, carrier_j, _ = assemble_pressure(model, rows, pairs, table, unknown, jnp.asarray(1.0))
+    assert int(np.sum(np.asarray(system.rows) < n)) > 10  # fine rows with fictitious neighbours
+    assert system.cols.shape[0] < n / 4  # the second parents sit in a small block, not in every row
+    # the same K entry by entry, in numpy, from the pair weights
+    idx, par = np.asarray(pairs.idx), np.asarray(pairs.parents)
+    a_w = np.asarray(rows.lap_coef)[:, None] * np.where(np.asarray(carrier_j), np.asarray(pairs.weight(rows.re_lap)), 0)
+    unk = np.asarray(unknown)
+    v = np.random.default_rng(0).normal(size=n)
+    ref = np.zeros(n)
+    for i in np.nonzero(unk)[0]:
+        ref[i] = np.asarray(system.diag)[i] * v[i]
+        for k, j in enumerate(idx[i]):
+            if j < n and unk[j]:
+                ref[i] -= a_w[i, k] * v[j]
+            elif n <= j < n + len(par):
+                for q in par[j - n]:
+                    ref[i] -= 0.5 * a_w[i, k] * v[q] * unk[q]
+    ref[~unk] = v[~unk]
+    np.testing.assert_allclose(np.asarray(system.matvec(jnp.asarray(v))), ref, rtol=1e-12, atol=1e-9)
+    # too few rows for the block: the map says so (the driver then re-allocates)
+    small = table.set(caps=table.caps[:7] + (int(np.sum(np.asarray(system.rows) < n)) - 1,))
+    assert bool(model.search.rebuild(x, small, state.active).did_buffer_overflow)
+
+
 def test_gmres_solves_the_asymmetric_multiresolution_system_like_a_dense_solve():
     bvp = _load("multires_bvp")
     model, state, _ = bvp.case(0.1, True, "jacobi")

@@ -1,0 +1,95 @@
+"""Where a multiresolution step's time goes, against the all-fine step of the same tank (issue 5, stage 4).
+
+    python benchmarks/multires_stages.py --l0 0.1 --out benchmarks/results/multires_stages_l0_0.1
+
+The 120 m x 10 m still-water tank of `experiments/multires_perf.py` (fine where x < 30 m, 75 % coarse), after
+`--warm` steps: the whole step and, each jitted alone on that state (median of `--repeat` calls, compile
+excluded), the predictor, the resolution changes (`multires.convert`), the border map update when it is kept
+and when it is rebuilt, one pair geometry, the prepare stage, the PPE solve and the corrector; the same for the
+all-fine model (CG). Prints and writes DIR/multires_stages.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from datetime import date
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+from multires_perf import _config, _snap  # noqa: E402
+
+from mpsjax.model import build_model  # noqa: E402
+from mpsjax.simulate import allocate_neighbors  # noqa: E402
+from mpsjax.step import _convert, make_step, make_substages  # noqa: E402
+
+
+def _timeit(fn, *args, repeat: int):
+    """Median wall time (ms) of a compiled call and its result."""
+    out = fn(*args)
+    jax.block_until_ready(out)
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn(*args)
+        jax.block_until_ready(out)
+        times.append(time.perf_counter() - t)
+    return 1e3 * float(np.median(times)), out
+
+
+def stages(l0: float, fine_fraction: float | None, warm: int, repeat: int) -> dict:
+    model, state, params = build_model(_config(l0, fine_fraction, 1e-3))
+    nbrs = allocate_neighbors(model, state)
+    step = jax.jit(make_step(model))
+    for _ in range(warm):
+        state, nbrs, d = step(state, nbrs, params)
+    st = make_substages(model)
+    ms = {"n_particles": model.n_particles}
+    ms["step"], _ = _timeit(step, state, nbrs, params, repeat=repeat)
+    ms["predict"], pred = _timeit(jax.jit(st.predict), state, nbrs, params, repeat=repeat)
+    if model.multires:
+        ms["convert"], _ = _timeit(jax.jit(lambda p, s: _convert(model, p, s)), pred, state, repeat=repeat)
+        ms["map_kept"], nb = _timeit(jax.jit(model.search.update), pred.r_star, nbrs, state.active, repeat=repeat)
+        ms["map_rebuilt"], _ = _timeit(jax.jit(model.search.rebuild), pred.r_star, nbrs, state.active,
+                                       repeat=repeat)
+    else:
+        ms["table_kept"], nb = _timeit(jax.jit(model.search.update), pred.r_star, nbrs, repeat=repeat)
+        ms["table_rebuilt"], _ = _timeit(jax.jit(model.search.rebuild), pred.r_star, nbrs, repeat=repeat)
+    ms["pairs"], _ = _timeit(jax.jit(model.search.pairs), pred.r_star, nb, repeat=repeat)
+    ms["prepare"], prob = _timeit(jax.jit(st.prepare), state, pred, nb, params, repeat=repeat)
+    ms["solve"], (p, info) = _timeit(jax.jit(st.solve), state, prob, repeat=repeat)
+    ms["ppe_iterations"] = int(info.iterations)
+    ms["correct"], _ = _timeit(jax.jit(st.correct), state, prob, p, info, nb, params, repeat=repeat)
+    return ms
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--l0", type=float, default=0.1, help="fine spacing, m")
+    ap.add_argument("--warm", type=int, default=3, help="steps from rest before the timing")
+    ap.add_argument("--repeat", type=int, default=7)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    l0 = _snap(args.l0)
+    result = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(), "date": date.today().isoformat(),
+              "backend": jax.default_backend(), "l0_fine": l0, "unit": "ms"}
+    for name, frac in (("all_fine", None), ("coarse_75pct", 0.25)):
+        result[name] = stages(l0, frac, args.warm, args.repeat)
+        print(name, json.dumps(result[name]), flush=True)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "multires_stages.json").write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
