@@ -166,12 +166,12 @@ def test_the_map_is_kept_while_particles_move_less_than_half_the_skin_and_rebuil
     assert not np.any(np.asarray(converted.idx) == len(pos) - 1)
     assert np.any(np.asarray(table.idx) == len(pos) - 1)
     # the kept map's pair geometry still follows the particles, and equals the rebuilt map's
-    fresh = mapping.rebuild(near, kept)
+    fresh = jax.jit(mapping.rebuild)(near, kept)
     np.testing.assert_allclose(_pnd(np.asarray(near), mapping, kept), _pnd(np.asarray(near), mapping, fresh),
                                atol=1e-12)
 
 
-def test_border_matrix_vector_product_splits_every_fictitious_entry_half_and_half_between_its_parents():
+def test_border_matrix_splits_fictitious_entries_between_parents_and_gmres_solves_it_like_a_dense_solve():
     bvp = _load("multires_bvp")
     model, state, _ = bvp.case(0.1, True, "jacobi")
     from mpsjax.simulate import allocate_neighbors
@@ -186,7 +186,7 @@ def test_border_matrix_vector_product_splits_every_fictitious_entry_half_and_hal
     system, carrier_j, _ = assemble_pressure(model, rows, pairs, table, unknown, jnp.asarray(1.0))
     assert int(np.sum(np.asarray(system.rows) < n)) > 10  # fine rows with fictitious neighbours
     assert system.cols.shape[0] < n / 4  # the second parents sit in a small block, not in every row
-    # the same K entry by entry, in numpy, from the pair weights
+    # the product, entry by entry in numpy from the pair weights: a fictitious entry goes half to each parent
     idx, par = np.asarray(pairs.idx), np.asarray(pairs.parents)
     a_w = np.asarray(rows.lap_coef)[:, None] * np.where(np.asarray(carrier_j), np.asarray(pairs.weight(rows.re_lap)), 0)
     unk = np.asarray(unknown)
@@ -204,21 +204,8 @@ def test_border_matrix_vector_product_splits_every_fictitious_entry_half_and_hal
     np.testing.assert_allclose(np.asarray(system.matvec(jnp.asarray(v))), ref, rtol=1e-12, atol=1e-9)
     # too few rows for the block: the map says so (the driver then re-allocates)
     small = table.set(caps=table.caps[:7] + (int(np.sum(np.asarray(system.rows) < n)) - 1,))
-    assert bool(model.search.rebuild(x, small, state.active).did_buffer_overflow)
-
-
-def test_gmres_solves_the_asymmetric_multiresolution_system_like_a_dense_solve():
-    bvp = _load("multires_bvp")
-    model, state, _ = bvp.case(0.1, True, "jacobi")
-    from mpsjax.simulate import allocate_neighbors
-    from mpsjax.step import assemble_pressure, row_constants
-
-    x = state.position
-    table = allocate_neighbors(model, state)
-    pairs = model.search.pairs(x, table)
-    unknown = jnp.asarray(model.kind != 2) & (x[:, 1] < 1.9) & state.active
-    system, _, _ = assemble_pressure(model, row_constants(model), pairs, table, unknown, jnp.asarray(1.0))
-    n = len(model.kind)
+    assert bool(jax.jit(model.search.rebuild)(x, small, state.active).did_buffer_overflow)
+    # GMRES on the asymmetric K gives the dense solution
     dense = np.asarray(jax.vmap(system.matvec)(jnp.eye(n))).T
     assert np.max(np.abs(dense - dense.T)) > 1e-3 * np.max(np.abs(dense))  # really asymmetric
     f = jnp.asarray(np.where(np.asarray(unknown), np.sin(np.asarray(x[:, 0])), 0.0))
