@@ -15,7 +15,6 @@ import argparse
 import json
 import platform
 import sys
-import time
 from datetime import date
 from pathlib import Path
 
@@ -23,27 +22,19 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import numpy as np  # noqa: E402
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 from multires_perf import _config, _snap  # noqa: E402
+from run import _timeit  # noqa: E402 -- benchmarks/run.py: median wall time of a compiled call
 
 from mpsjax.model import build_model  # noqa: E402
 from mpsjax.simulate import allocate_neighbors  # noqa: E402
 from mpsjax.step import _convert, make_step, make_substages  # noqa: E402
 
 
-def _timeit(fn, *args, repeat: int):
-    """Median wall time (ms) of a compiled call and its result."""
+def _timed(fn, *args, repeat: int):
+    """Median wall time (ms) of a compiled call, and its result."""
     out = fn(*args)
-    jax.block_until_ready(out)
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = fn(*args)
-        jax.block_until_ready(out)
-        times.append(time.perf_counter() - t)
-    return 1e3 * float(np.median(times)), out
+    return 1e3 * _timeit(fn, *args, repeat=repeat), out
 
 
 def stages(l0: float, fine_fraction: float | None, warm: int, repeat: int) -> dict:
@@ -54,21 +45,21 @@ def stages(l0: float, fine_fraction: float | None, warm: int, repeat: int) -> di
         state, nbrs, d = step(state, nbrs, params)
     st = make_substages(model)
     ms = {"n_particles": model.n_particles}
-    ms["step"], _ = _timeit(step, state, nbrs, params, repeat=repeat)
-    ms["predict"], pred = _timeit(jax.jit(st.predict), state, nbrs, params, repeat=repeat)
+    ms["step"], _ = _timed(step, state, nbrs, params, repeat=repeat)
+    ms["predict"], pred = _timed(jax.jit(st.predict), state, nbrs, params, repeat=repeat)
     if model.multires:
-        ms["convert"], _ = _timeit(jax.jit(lambda p, s: _convert(model, p, s)), pred, state, repeat=repeat)
-        ms["map_kept"], nb = _timeit(jax.jit(model.search.update), pred.r_star, nbrs, state.active, repeat=repeat)
-        ms["map_rebuilt"], _ = _timeit(jax.jit(model.search.rebuild), pred.r_star, nbrs, state.active,
+        ms["convert"], _ = _timed(jax.jit(lambda p, s: _convert(model, p, s)), pred, state, repeat=repeat)
+        ms["map_kept"], nb = _timed(jax.jit(model.search.update), pred.r_star, nbrs, state.active, repeat=repeat)
+        ms["map_rebuilt"], _ = _timed(jax.jit(model.search.rebuild), pred.r_star, nbrs, state.active,
                                        repeat=repeat)
     else:
-        ms["table_kept"], nb = _timeit(jax.jit(model.search.update), pred.r_star, nbrs, repeat=repeat)
-        ms["table_rebuilt"], _ = _timeit(jax.jit(model.search.rebuild), pred.r_star, nbrs, repeat=repeat)
-    ms["pairs"], _ = _timeit(jax.jit(model.search.pairs), pred.r_star, nb, repeat=repeat)
-    ms["prepare"], prob = _timeit(jax.jit(st.prepare), state, pred, nb, params, repeat=repeat)
-    ms["solve"], (p, info) = _timeit(jax.jit(st.solve), state, prob, repeat=repeat)
+        ms["table_kept"], nb = _timed(jax.jit(model.search.update), pred.r_star, nbrs, repeat=repeat)
+        ms["table_rebuilt"], _ = _timed(jax.jit(model.search.rebuild), pred.r_star, nbrs, repeat=repeat)
+    ms["pairs"], _ = _timed(jax.jit(model.search.pairs), pred.r_star, nb, repeat=repeat)
+    ms["prepare"], prob = _timed(jax.jit(st.prepare), state, pred, nb, params, repeat=repeat)
+    ms["solve"], (p, info) = _timed(jax.jit(st.solve), state, prob, repeat=repeat)
     ms["ppe_iterations"] = int(info.iterations)
-    ms["correct"], _ = _timeit(jax.jit(st.correct), state, prob, p, info, nb, params, repeat=repeat)
+    ms["correct"], _ = _timed(jax.jit(st.correct), state, prob, p, info, nb, params, repeat=repeat)
     return ms
 
 

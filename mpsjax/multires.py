@@ -56,6 +56,7 @@ class MappedTable:
     did_buffer_overflow: jnp.ndarray  # bool
     reference_position: jnp.ndarray  # (N, d) positions the map was built at (search-box coordinates)
     reference_active: jnp.ndarray  # (N,) slots in use when it was built (a conversion forces a rebuild)
+    border_rows: jnp.ndarray  # (R,) the fine rows that list fictitious neighbours, padded with N
     caps: tuple  # static: (cell_fine, cell_coarse, width_fine, width_coarse, band, fictitious, fict_per_row,
     #                       fict_rows: fine rows with a fictitious neighbour)
 
@@ -66,14 +67,10 @@ class MappedTable:
     def fict_per_row(self) -> int:
         return self.caps[6]
 
-    @property
-    def fict_rows(self) -> int:
-        return self.caps[7]
-
 
 jax.tree_util.register_dataclass(MappedTable, data_fields=["idx", "parents", "fictitious", "simplified",
                                                            "did_buffer_overflow", "reference_position",
-                                                           "reference_active"], meta_fields=["caps"])
+                                                           "reference_active", "border_rows"], meta_fields=["caps"])
 
 
 def _box_distances(x: jnp.ndarray, lo: jnp.ndarray, hi: jnp.ndarray):
@@ -296,10 +293,11 @@ class BorderMapping:
         idx = jnp.concatenate([idx_f, idx_c])
         n_fict = jnp.sum((idx >= n) & (idx < m), axis=1)
         per_row, rows = jnp.max(n_fict), jnp.sum(n_fict > 0)
+        (border_rows,) = jnp.nonzero(n_fict > 0, size=fict_rows, fill_value=n)
         over = over_c | over_r | over_f | (per_row > fict_row) | (rows > fict_rows)
         return MappedTable(idx=idx, parents=parents, fictitious=used, simplified=simplified,
                            did_buffer_overflow=over, reference_position=x, reference_active=act,
-                           caps=caps), (per_row, rows)
+                           border_rows=border_rows, caps=caps), (per_row, rows)
 
     # ---- NeighborSearch interface -------------------------------------------------------------------------
 
@@ -384,7 +382,7 @@ class BorderMapping:
         f_slot = f_slot.at[nf:].set(False)  # only fine rows list fictitious particles
         seg = jnp.where(f_slot, table.idx - n, m - n)
         # nearest real fine particle of every fictitious one, over the few rows that list fictitious particles
-        (rows,) = jnp.nonzero(jnp.any(f_slot, axis=1), size=table.fict_rows, fill_value=n)
+        rows = table.border_rows
         r_rows = jnp.minimum(rows, n - 1)
         f_rows = f_slot[r_rows] & (rows < n)[:, None]
         nearest = jax.ops.segment_min(jnp.where(f_rows, r[r_rows], jnp.inf).ravel(),
@@ -514,12 +512,12 @@ class BorderSystem(PoissonSystem):
 
 
 def assemble(pairs: Pairs, w_lap: jnp.ndarray, coef: jnp.ndarray, unknown: jnp.ndarray, counts: jnp.ndarray,
-             shift: jnp.ndarray, fict_per_row: int, fict_rows: int) -> BorderSystem:
+             shift: jnp.ndarray, fict_per_row: int, rows: jnp.ndarray) -> BorderSystem:
     """The asymmetric multiresolution K over the real unknowns (report Part 2, "Pressure calculation").
 
     A fictitious neighbour f of row i enters as  coef_i w_if (P_f - P_i)  with P_f = (P_a + P_b)/2, so its entry
-    goes half to each parent's column: P_a's half in the slot of f, P_b's into the border block (at most
-    `fict_rows` rows, `fict_per_row` entries each); `counts` marks the neighbours that enter the diagonal, as in
+    goes half to each parent's column: P_a's half in the slot of f, P_b's into the border block (the map's border
+    `rows`, `fict_per_row` entries each); `counts` marks the neighbours that enter the diagonal, as in
     `ppe.assemble`.
     """
     n = unknown.shape[0]
@@ -531,7 +529,6 @@ def assemble(pairs: Pairs, w_lap: jnp.ndarray, coef: jnp.ndarray, unknown: jnp.n
     unk_p = jnp.concatenate([unknown, jnp.zeros(1, bool)])
     half = jnp.where(fict, 0.5, 1.0)
     off_a = jnp.where(unknown[:, None] & unk_p[pa], half * a_w, 0.0)
-    (rows,) = jnp.nonzero(jnp.any(fict, axis=1), size=fict_rows, fill_value=n)
     r = jnp.minimum(rows, n - 1)
     used = (rows < n)[:, None]
     fict_r = fict[r] & used

@@ -114,7 +114,7 @@ def assemble_pressure(model: Model, rows: RowConstants, pairs, nbrs, unknown: jn
     w_pp = jnp.where(carrier_j, w_l, 0.0)
     if model.multires:
         system = multires.assemble(pairs, w_pp, rows.lap_coef, unknown, carrier_j, shift, nbrs.fict_per_row,
-                                   nbrs.fict_rows)
+                                   nbrs.border_rows)
     else:
         system = ppe.assemble(pairs.idx, w_pp, rows.lap_coef, unknown, carrier_j, shift)
     return system, carrier_j, w_l

@@ -203,7 +203,8 @@ def test_border_matrix_splits_fictitious_entries_between_parents_and_gmres_solve
     ref[~unk] = v[~unk]
     np.testing.assert_allclose(np.asarray(system.matvec(jnp.asarray(v))), ref, rtol=1e-12, atol=1e-9)
     # too few rows for the block: the map says so (the driver then re-allocates)
-    small = table.set(caps=table.caps[:7] + (int(np.sum(np.asarray(system.rows) < n)) - 1,))
+    cap = int(np.sum(np.asarray(system.rows) < n)) - 1
+    small = table.set(caps=table.caps[:7] + (cap,), border_rows=table.border_rows[:cap])
     assert bool(jax.jit(model.search.rebuild)(x, small, state.active).did_buffer_overflow)
     # GMRES on the asymmetric K gives the dense solution
     dense = np.asarray(jax.vmap(system.matvec)(jnp.eye(n))).T
