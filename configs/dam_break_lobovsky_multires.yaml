@@ -33,6 +33,7 @@ multires:
   max_conversions: 64          # resolution changes of each kind per step at most
   restart: 10                  # GMRES restart length
   keep_map: true               # keep the border map while particles moved < skin/2 (false: rebuild every step)
+  blend: 1.0                   # a map rebuild's PND jump enters the source over blend x 2 l0/c_s (0: at once)
 probes:
   pressure:                    # Lobovsky's sensors on the far wall x = 1.61 m; P1 has experimental data
     - {name: P1, position: [1.61, 0.003], reference: lobovsky2014_H300_sensor1.csv}

@@ -22,6 +22,7 @@ multires:
   fine_region: [-.inf, -.inf, 0.3, .inf]   # fine where x < 0.3 m (a half-plane), coarse elsewhere
   restart: 30                  # GMRES restart length
   keep_map: true               # keep the border map while particles moved < skin/2 (false: rebuild every step)
+  blend: 1.0                   # a map rebuild's PND jump enters the source over blend x 2 l0/c_s (0: at once)
 probes:
   pressure:                    # sensors: [x, y] on a wall surface
     - {name: bottom_fine, position: [0.15, 0.0]}

@@ -49,6 +49,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--fade", default=None, help="LO,HI: the fictitious fade window in fine spacings (default "
                     "multires.FADE), e.g. 0,0.01 for almost no fade")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--window", default=None, help="X0,X1,Y0,Y1: with --out, also draw this close-up (m) as "
+                    "DIR/multires_border_closeup.png: fine and coarse particles coloured by n/n0, fictitious "
+                    "ones as crosses sized by their fade factor")
     args = ap.parse_args(argv)
     if args.fade:
         multires.FADE = tuple(float(v) for v in args.fade.split(","))
@@ -117,7 +120,43 @@ def main(argv: list[str] | None = None) -> dict:
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "multires_border_band.json").write_text(json.dumps(result, indent=2))
+        if args.window:
+            _closeup(args.out / "multires_border_closeup.png", [float(v) for v in args.window.split(",")], pos,
+                     act & fluid_slot, fine_slot, nd, table, np.asarray(pairs.factor), idx, n, border, t)
     return result
+
+
+def _closeup(path: Path, window: list[float], pos, fluid, fine_slot, nd, table, factor, idx, n, border, t) -> None:
+    """Close-up of the border: fluid particles coloured by n/n0 (fine small, coarse large), fictitious crosses."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x0, x1, y0, y1 = window
+    inside = (pos[:, 0] > x0) & (pos[:, 0] < x1) & (pos[:, 1] > y0) & (pos[:, 1] < y1)
+    fig, ax = plt.subplots(figsize=(10, 10 * (y1 - y0) / (x1 - x0) + 1.2))
+    for fine, size, mark in ((True, 40, "o"), (False, 160, "s")):
+        m = fluid & inside & (fine_slot == fine)
+        sc = ax.scatter(pos[m, 0], pos[m, 1], c=nd[m], s=size, marker=mark, cmap="coolwarm_r", vmin=0.7, vmax=1.1,
+                        edgecolors="k", linewidths=0.5, label="fine" if fine else "coarse")
+    used = np.asarray(table.fictitious)
+    par = np.asarray(table.parents)
+    fpos = 0.5 * (pos[par[:, 0]] + pos[par[:, 1]])
+    fade = np.ones(len(used))  # a fictitious particle's fade factor, as its fine rows see it
+    for f in np.nonzero(used)[0]:
+        seen = idx == n + f
+        if seen.any():
+            fade[f] = factor[seen].max()
+    m = used & (fpos[:, 0] > x0) & (fpos[:, 0] < x1) & (fpos[:, 1] > y0) & (fpos[:, 1] < y1)
+    ax.scatter(fpos[m, 0], fpos[m, 1], marker="x", s=10 + 50 * fade[m], c="k", linewidths=1, label="fictitious")
+    ax.axvline(border, color="g", lw=1, ls="--", label="border")
+    ax.set(xlim=(x0, x1), ylim=(y0, y1), aspect="equal", xlabel="x [m]", ylabel="y [m]",
+           title=f"t = {t:.3f} s: n/n0 at the border (crosses: fictitious, size = fade factor)")
+    fig.colorbar(sc, ax=ax, label="n/n0", shrink=0.8)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.savefig(path, dpi=130, bbox_inches="tight")
+    plt.close(fig)
 
 
 if __name__ == "__main__":

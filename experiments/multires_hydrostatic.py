@@ -7,7 +7,8 @@ Runs configs/hydrostatic_multires.yaml (0.6 m x 0.5 m of water, fine 1 cm for x 
 into DIR/run/result.h5; `--rescore` only re-reads an existing one. Bottom pressure: each wall probe averaged over
 the second half of the run, over rho g H (H = reference_height); `left_5pct_at_s` / `left_10pct_at_s`: the
 first time after 0.2 s that a bottom probe leaves rho g H +- 5 % / 10 %. Fluid volume: sum of (each particle's
-l0)^2 over the fluid particles of every snapshot. Writes DIR/multires_hydrostatic.json and DIR/multires_hydrostatic.png.
+l0)^2 over the fluid particles of every snapshot. RMS fluid speed per snapshot within 6 fine spacings of the border
+(x = fine_region x1) and beyond 12. Writes DIR/multires_hydrostatic.json and DIR/multires_hydrostatic.png.
 """
 
 from __future__ import annotations
@@ -47,13 +48,19 @@ def main(argv: list[str] | None = None) -> dict:
         t = f["probes/bottom_fine/time"][:]
         bottom = {k: f[f"probes/{k}/value"][:] for k in ("bottom_fine", "bottom_coarse")}
         levels = {k: f[f"probes/{k}/value"][:] for k in ("level_fine", "level_coarse")}
-        vol, times = [], []
+        vol, times, rms_near, rms_far = [], [], [], []
+        border = cfg.multires.fine_region[2] if cfg.multires.enabled else 0.5 * cfg.tank.length
         for name in sorted(f["snapshots"]):
             g = f["snapshots"][name]
             fluid = g["kind"][:] == 0
             spacing = g["spacing"][:] if "spacing" in g else np.full(fluid.shape, cfg.particle_spacing)
             vol.append(float(np.sum(spacing[fluid] ** 2)))
             times.append(float(g.attrs["time"]))
+            dist = np.abs(g["position"][:][:, 0] - border)
+            speed2 = np.sum(g["velocity"][:] ** 2, axis=1)
+            near, far = fluid & (dist < 6 * cfg.particle_spacing), fluid & (dist > 12 * cfg.particle_spacing)
+            rms_near.append(float(np.sqrt(speed2[near].mean())) if near.any() else 0.0)
+            rms_far.append(float(np.sqrt(speed2[far].mean())) if far.any() else 0.0)
         ms = f["diagnostics/max_speed"][:]
     depth = cfg.reference_height  # H, the still-water depth
     rgh = cfg.fluid.density * cfg.fluid.gravity * depth
@@ -66,7 +73,8 @@ def main(argv: list[str] | None = None) -> dict:
            "left_10pct_at_s": _stable_until(t, bottom, rgh, 0.10),
            "max_speed": float(ms.max()), "max_speed_late": float(ms[late].max()),
            "volume_change": float(vol[-1] / vol[0] - 1), "volume_max_change": float(np.max(np.abs(
-               np.array(vol) / vol[0] - 1)))}
+               np.array(vol) / vol[0] - 1))),
+           "snapshot_times": times, "rms_speed_near_border": rms_near, "rms_speed_far_from_border": rms_far}
     if res is not None:
         out.update(converted=int(d["converted"].sum()), wall_s=wall, n_slots=res.model.n_particles,
                    ppe_iterations_mean=float(d["ppe_iterations"].mean()))

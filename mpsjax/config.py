@@ -141,6 +141,9 @@ class MultiresConfig:
                                               "(the multiresolution PPE is asymmetric)")
     keep_map: bool = _spec(True, doc="keep the border map while particles moved less than half the skin, as a "
                                      "neighbour table (false: rebuild it at every step, as before 2026-12-14)")
+    blend: float = _spec(1.0, lo=0.0, hi=100.0, doc="time over which the jump a map rebuild makes in a particle's "
+                                                   "PND enters the PND source, in units of the coarse time scale "
+                                                   "2 l0 / c_s (it decays as exp(-t / T)); 0: at once")
 
 
 @dataclass(frozen=True)

@@ -17,8 +17,12 @@ and no particle changed resolution (fixed capacities, an overflow flag, host re-
 continuous in time where the report leaves it open, because every flip of the map is a jump in some particle's
 neighbourhood (a one-step pressure spike in still water):
 - sticky: each rebuild prefers the last step's representatives and triangle edges (STICKY_SIMPLIFY, STICKY_EDGE);
-- strays: a fine particle that crossed the border and waits to merge keeps representing its block, and a
-  fictitious particle fades out smoothly (`fictitious_fade`) as a real fine particle comes onto its site.
+- strays: a representative that crossed the border keeps its block while it waits to merge (the fictitious
+  particles between it and the coarse ones are on its edges), and fictitious particles fade out smoothly
+  (`fictitious_fade`) as a real fine particle comes onto their sites, each real particle taking the place of at
+  most one of them in all;
+- blended PND: what a rebuild changes in a particle's PND at fixed positions (`MappedTable.pnd_offset`) enters
+  the PND source over `multires.blend` x 2 l0/c_s instead of in one step (see `step.make_step`).
 """
 
 from __future__ import annotations
@@ -31,7 +35,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpsjax.neighbors import CellGrid, Pairs, _cell_counts, build_pairs, compact_rows, component_sum, gather
+from mpsjax.neighbors import (
+    CellGrid,
+    Pairs,
+    _cell_counts,
+    build_pairs,
+    compact_rows,
+    component_sum,
+    gather,
+    moved_past_half_skin,
+)
 from mpsjax.ppe import PoissonSystem
 
 FINE, COARSE = 0, 1
@@ -39,6 +52,8 @@ EDGE = 1.5  # longest triangulation edge, in coarse spacings (axis edges 1, diag
 CLOSE = 12  # slots of the close-neighbour list used for the triangulation (8 on a lattice)
 STICKY_SIMPLIFY = 0.75  # a new representative must be nearer its block node by this much (l_fine^2, squared)
 FADE = (0.4, 0.8)  # a fictitious particle fades out as a real fine particle comes this close (l_fine)
+CORE = (0.2, 0.4)  # ... and is gone, whatever its share, once one is this close (the kernel grows as 1/r)
+STRAY_PRIORITY = 16.0  # a strayed representative's head start, in l_fine^2: more than any squared distance to a node
 STICKY_EDGE = 0.15  # an edge of the last map counts this fraction shorter (keeps a diagonal until it is clearly long)
 
 
@@ -57,6 +72,7 @@ class MappedTable:
     reference_position: jnp.ndarray  # (N, d) positions the map was built at (search-box coordinates)
     reference_active: jnp.ndarray  # (N,) slots in use when it was built (a conversion forces a rebuild)
     border_rows: jnp.ndarray  # (R,) the fine rows that list fictitious neighbours, padded with N
+    pnd_offset: jnp.ndarray  # (N,) part of each row's PND jumps at past rebuilds not yet let into the source
     caps: tuple  # static: (cell_fine, cell_coarse, width_fine, width_coarse, band, fictitious, fict_per_row,
     #                       fict_rows: fine rows with a fictitious neighbour)
 
@@ -70,7 +86,8 @@ class MappedTable:
 
 jax.tree_util.register_dataclass(MappedTable, data_fields=["idx", "parents", "fictitious", "simplified",
                                                            "did_buffer_overflow", "reference_position",
-                                                           "reference_active", "border_rows"], meta_fields=["caps"])
+                                                           "reference_active", "border_rows", "pnd_offset"],
+                             meta_fields=["caps"])
 
 
 def _box_distances(x: jnp.ndarray, lo: jnp.ndarray, hi: jnp.ndarray):
@@ -160,7 +177,7 @@ class BorderMapping:
         `convert`) counts in the block of its projection onto the box, so the block keeps its representative.
         With `previous` (last step's selection) the map is sticky: a block changes representative only when
         another fine particle is nearer its node by STICKY_SIMPLIFY l_fine^2 in squared distance, so jitter does
-        not flip the selection.
+        not flip the selection, and a representative that strayed out of the box keeps its block while it is out.
         """
         phys = x + jnp.asarray(self.origin, x.dtype)
         lo, hi = jnp.asarray(self.lo, x.dtype), jnp.asarray(self.hi, x.dtype)
@@ -178,6 +195,10 @@ class BorderMapping:
         d2 = jnp.sum((phys - node) ** 2, axis=1)
         if previous is not None:
             d2 = d2 - jnp.where(previous, STICKY_SIMPLIFY * self.l_fine**2, 0.0)
+            # a representative that strayed out of the box keeps its block while it is out: the fictitious particles
+            # around it are on its edges to the coarse ones, and handing the block to a particle inside would take
+            # them away and leave it in a hole of the coarse lattice (n ~ n0/2, free surface inside the water)
+            d2 = jnp.where(previous & (out > 0), d2 - STRAY_PRIORITY * self.l_fine**2, d2)
         key = jnp.where(band, d2, jnp.inf)
         best = band & (key <= jax.ops.segment_min(key, block, num_segments=nb)[block])
         ids = jnp.where(best, jnp.arange(n), n)
@@ -294,10 +315,11 @@ class BorderMapping:
         n_fict = jnp.sum((idx >= n) & (idx < m), axis=1)
         per_row, rows = jnp.max(n_fict), jnp.sum(n_fict > 0)
         (border_rows,) = jnp.nonzero(n_fict > 0, size=fict_rows, fill_value=n)
+        offset = jnp.zeros(n, x.dtype) if previous is None else previous.pnd_offset
         over = over_c | over_r | over_f | (per_row > fict_row) | (rows > fict_rows)
         return MappedTable(idx=idx, parents=parents, fictitious=used, simplified=simplified,
                            did_buffer_overflow=over, reference_position=x, reference_active=act,
-                           border_rows=border_rows, caps=caps), (per_row, rows)
+                           border_rows=border_rows, caps=caps, pnd_offset=offset), (per_row, rows)
 
     # ---- NeighborSearch interface -------------------------------------------------------------------------
 
@@ -351,8 +373,8 @@ class BorderMapping:
         simplification and triangulation where they are still valid."""
         x = position - jnp.asarray(self.origin, position.dtype)
         act = jnp.ones(x.shape[0], bool) if active is None else active
-        moved = jnp.max(jnp.sum((x - table.reference_position) ** 2, axis=1))
-        stale = ~(moved < (0.5 * self.skin) ** 2) | jnp.any(act != table.reference_active) | (not self.keep)
+        stale = (moved_past_half_skin(x, table.reference_position, self.skin)
+                 | jnp.any(act != table.reference_active) | (not self.keep))
 
         def rebuild(t):
             new, _ = self._map(x, t.caps, act, previous=t)
@@ -381,22 +403,31 @@ class BorderMapping:
         f_slot = (table.idx >= n) & valid
         f_slot = f_slot.at[nf:].set(False)  # only fine rows list fictitious particles
         seg = jnp.where(f_slot, table.idx - n, m - n)
-        # nearest real fine particle of every fictitious one, over the few rows that list fictitious particles
+        # over the few rows that list fictitious particles: the nearest real fine particle of every fictitious one
         rows = table.border_rows
         r_rows = jnp.minimum(rows, n - 1)
         f_rows = f_slot[r_rows] & (rows < n)[:, None]
-        nearest = jax.ops.segment_min(jnp.where(f_rows, r[r_rows], jnp.inf).ravel(),
-                                      jnp.where(f_rows, seg[r_rows], m - n).ravel(), num_segments=m - n + 1)[: m - n]
-        fade = fictitious_fade(nearest / self.l_fine)
+        r_f = jnp.where(f_rows, r[r_rows], jnp.inf)
+        seg_f = jnp.where(f_rows, seg[r_rows], m - n).ravel()
+        nearest = jax.ops.segment_min(r_f.ravel(), seg_f, num_segments=m - n + 1)[: m - n]
+        # each real fine particle takes the place of at most one fictitious particle, shared among the sites it
+        # overlaps (1 - fade of each), so a stray between two sites removes one of them, not both
+        overlap = jnp.where(f_rows, 1.0 - fictitious_fade(r_f / self.l_fine), 0.0)
+        total = jnp.sum(overlap, axis=1, keepdims=True)
+        share = overlap * jnp.minimum(1.0, total) / jnp.where(total > 0, total, 1.0)
+        taken = jax.ops.segment_sum(share.ravel(), seg_f, num_segments=m - n + 1)[: m - n]
+        core = fictitious_fade(nearest / self.l_fine, CORE)
+        fade = jnp.minimum(jnp.clip(1.0 - taken, 0.0, 1.0), core)
         factor = jnp.where(f_slot, jnp.concatenate([fade, jnp.ones(1, r.dtype)])[seg], 1.0)
         return Pairs(idx=table.idx, valid=valid, xij=xij, r=r, parents=table.parents, factor=factor)
 
 
-def fictitious_fade(d: jnp.ndarray) -> jnp.ndarray:
-    """Kernel factor of a fictitious particle whose nearest real fine particle is d fine spacings away: 1 from
-    FADE[1] on (its place on the refined lattice is free), 0 below FADE[0] (a fine particle that strayed across
-    the border has taken it), smooth between, so a stray never sits on top of a fictitious particle."""
-    s = jnp.clip((d - FADE[0]) / (FADE[1] - FADE[0]), 0.0, 1.0)
+def fictitious_fade(d: jnp.ndarray, window: tuple[float, float] | None = None) -> jnp.ndarray:
+    """1 where a real fine particle is d >= FADE[1] fine spacings from a fictitious site (the site is free), 0 at
+    d <= FADE[0] (the particle has taken it), smooth between; 1 - fade is how much of the site it overlaps.
+    `window` replaces FADE (CORE: the site is gone, whatever its share, when a particle is that close)."""
+    lo, hi = FADE if window is None else window
+    s = jnp.clip((d - lo) / (hi - lo), 0.0, 1.0)
     return s * s * (3.0 - 2.0 * s)
 
 

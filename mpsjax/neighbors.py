@@ -212,6 +212,13 @@ def build_pairs(grid: CellGrid, queries: jnp.ndarray, points: jnp.ndarray, radiu
     return idx, overflow
 
 
+def moved_past_half_skin(x: jnp.ndarray, reference: jnp.ndarray, skin: float) -> jnp.ndarray:
+    """True when some particle moved skin/2 or more since `reference` (or a position is not finite): a table built
+    with radius cutoff + skin is then no longer sure to hold every pair closer than cutoff."""
+    moved = jnp.max(jnp.sum((x - reference) ** 2, axis=1))
+    return ~(moved < (0.5 * skin) ** 2)
+
+
 @dataclass(frozen=True)
 class NeighborSearch:
     """Host-side factory of dense neighbour tables over the (shifted) tank box, by one of two backends.
@@ -276,14 +283,14 @@ class NeighborSearch:
         x = position - jnp.asarray(self.origin, position.dtype)
         if self.grid is None:
             return nbrs.update(x)
-        moved = jnp.max(jnp.sum((x - nbrs.reference_position) ** 2, axis=1))
         radius = self.cutoff + self.skin
 
         def rebuild(nb):
             idx, overflow = build_table(self.grid, x, radius, nb.cell_capacity, nb.idx.shape[1])
             return nb.set(idx=idx, reference_position=x, did_buffer_overflow=nb.did_buffer_overflow | overflow)
 
-        return jax.lax.cond(~(moved < (0.5 * self.skin) ** 2), rebuild, lambda nb: nb, nbrs)
+        return jax.lax.cond(moved_past_half_skin(x, nbrs.reference_position, self.skin), rebuild, lambda nb: nb,
+                            nbrs)
 
     def rebuild(self, position: jnp.ndarray, nbrs: partition.NeighborList) -> partition.NeighborList:
         """Rebuild the table at `position` unconditionally, keeping its capacities (jittable)."""

@@ -290,11 +290,14 @@ def make_step(model: Model) -> Callable:
     A multiresolution model changes the resolution of the fluid particles that crossed the border right after
     the predictor (at r*, `multires.convert`), then updates its border map there and, when the map was rebuilt,
     evaluates n^t through the new map at r^t = r* - dt u* (converted particles included), so the PND source and the
-    PPE see the same map.
+    PPE see the same map. The jump that makes in n^t at fixed positions is a change of the measurement, not a
+    compression: it is held in the map (`pnd_offset`) and let into the source as exp(-t/T), T = blend x 2 l0/c_s,
+    so a representative or triangle that flips does not kick the pressure field in one step.
     """
     predict, project = make_stages(model)
     search = model.search
     re_n = row_constants(model).re_pnd
+    blend = model.cfg.multires.blend if model.multires else 0.0
 
     def step(state: ParticleState, nbrs, params: Params):
         pred = predict(state, nbrs, params)
@@ -305,10 +308,16 @@ def make_step(model: Model) -> Callable:
             if pred.n_t is not None:  # n^t through the map the PPE uses: a map change is no phantom compression
                 def through_new_map(p):
                     r_t = p.r_star - params.dt * jnp.where((model.kind == FLUID)[:, None], p.u_star, 0.0)
-                    return dataclasses.replace(p, n_t=number_density(search.pairs(r_t, nbrs).weight(re_n)))
+                    n_new = number_density(search.pairs(r_t, nbrs).weight(re_n))
+                    return dataclasses.replace(p, n_t=n_new), n_new - p.n_t
 
                 rebuilt = jnp.any(nbrs.reference_position != old.reference_position)  # else n^t is already so
-                pred = jax.lax.cond(rebuilt, through_new_map, lambda p: p, pred)
+                pred, jump = jax.lax.cond(rebuilt, through_new_map, lambda p: (p, jnp.zeros_like(p.n_t)), pred)
+                if blend:  # the jump a rebuild makes in n^t (so in n0 - n^t) enters the source over T
+                    decay = jnp.exp(-params.dt * params.c_s / (blend * 2.0 * model.l0))
+                    offset = jnp.where(state.active, nbrs.pnd_offset * decay + jump, 0.0)
+                    nbrs = nbrs.set(pnd_offset=offset)
+                    pred = dataclasses.replace(pred, n_t=pred.n_t - offset)
         else:
             nbrs = search.update(jax.lax.stop_gradient(pred.r_star), nbrs)  # a constant of derivatives
         new, diag = project(state, pred, nbrs, params)

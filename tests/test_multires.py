@@ -147,6 +147,33 @@ def test_a_fine_particle_that_strays_onto_a_fictitious_site_fades_that_fictitiou
     assert w_on_site / lattice_constants(2.1, 1.0).n0 > 5  # what it would have added without the fade
 
 
+def test_a_stray_between_two_fictitious_sites_takes_the_place_of_one_fictitious_particle_not_two():
+    pos, nf, mapping = _block()
+    table = mapping.allocate(jnp.asarray(pos))
+    par = np.asarray(table.parents)[np.asarray(table.fictitious)]
+    fpos = 0.5 * (pos[par[:, 0]] + pos[par[:, 1]])
+    fine = np.arange(len(pos)) < nf
+    simplified = np.asarray(table.simplified)
+    column = [f for f in fpos if abs(f[0] - 0.205) < 1e-9 and 0.1 < f[1] < 0.2]
+    a = min(column, key=lambda f: f[1])
+    b = a + [0.0, L0]  # the next site up the same column
+    stray = int(np.argmin(np.where(fine & ~simplified, np.sum((pos - (a - [L0, 0])) ** 2, axis=1), np.inf)))
+    for frac, lost in ((0.5, 1.0), (0.0, 1.0), (0.3, 1.0)):
+        moved = pos.copy()
+        moved[stray] = a + frac * (b - a)  # crossed the border onto the segment between the two sites
+        t = mapping.update(jnp.asarray(moved), table)
+        pairs = mapping.pairs(jnp.asarray(moved), t)
+        idx, factor = np.asarray(pairs.idx), np.asarray(pairs.factor)
+        n_real = len(pos)
+        seen = {}  # one factor per fictitious particle, as any fine row sees it
+        for i in range(nf):
+            for k in np.nonzero(idx[i] >= n_real)[0]:
+                if idx[i, k] < n_real + len(t.fictitious):
+                    seen[int(idx[i, k])] = float(factor[i, k])
+        removed = sum(1.0 - v for v in seen.values())
+        assert abs(removed - lost) < 1e-6, (frac, removed)  # the stray's one place, whatever the position
+
+
 def test_the_map_is_kept_while_particles_move_less_than_half_the_skin_and_rebuilt_when_more_or_on_conversion():
     pos, nf, _ = _block()
     mapping = BorderMapping.create(pos.min(0) - L0, pos.max(0) + L0, lo=np.array([-np.inf, -np.inf]),
@@ -295,6 +322,44 @@ def test_conversion_waits_and_says_so_when_no_spare_slot_is_left():
     c = convert(mapping, np.ones(5, bool), jnp.asarray(x), jnp.zeros((5, 2)), jnp.zeros(5), None,
                 jnp.asarray(active), np.array([-1.0, -1.0]), 8)
     assert int(c.merged) == 0 and bool(c.out_of_slots) and np.asarray(c.active).all()
+
+
+def test_a_map_rebuild_enters_the_pnd_source_over_the_blend_time_not_at_once():
+    import dataclasses
+
+    from mpsjax.model import build_model
+    from mpsjax.simulate import allocate_neighbors
+    from mpsjax.step import make_step, row_constants
+
+    cfg = load_config(ROOT / "configs" / "hydrostatic_multires.yaml", [
+        "particle_spacing=0.02", "tank.length=0.32", "fluid.blocks=[[0, 0, 0.32, 0.24]]", "reference_height=0.24",
+        "multires.fine_region=[-.inf, -.inf, 0.16, .inf]", "time.dt=1e-3", "multires.blend=1.0", "probes.pressure=[]",
+        "probes.water_level=[]"])
+    model, state, params = build_model(cfg)
+    rng = np.random.default_rng(2)
+    fluid = (model.kind == 0)[:, None] & np.asarray(state.active)[:, None]
+    jitter = rng.uniform(-0.2, 0.2, state.position.shape) * 0.02 * np.asarray(model.search.scale)[:, None] * fluid
+    state = dataclasses.replace(state, position=state.position + jnp.asarray(jitter))
+    # the map of other positions (so its representatives and edges differ), marked stale: the step rebuilds it
+    old = allocate_neighbors(model, dataclasses.replace(state, position=state.position - 0.5 * jnp.asarray(jitter)))
+    old = old.set(reference_position=jnp.full_like(old.reference_position, jnp.inf))
+    step = jax.jit(make_step(model))
+    s1, t1, _ = step(state, old, params)
+    re_n = row_constants(model).re_pnd
+
+    def pnd(x, table):
+        return np.asarray(number_density(model.search.pairs(x, table).weight(re_n)))
+
+    # r^t of the step = the state's positions (still water: u = 0, r* = r^t + dt^2 g, r^t = r* - dt u*)
+    jump = pnd(state.position, t1) - pnd(state.position, old)
+    held = np.asarray(t1.pnd_offset)
+    act = np.asarray(s1.active)
+    assert np.abs(jump[act]).max() > 0.05 * model.c_pnd.n0  # the rebuild changed some PND by more than 5 %
+    np.testing.assert_allclose(held[act], jump[act], atol=1e-9 * model.c_pnd.n0)  # all of it held back at first
+    s2, t2, _ = step(s1, t1, params)  # map kept: the held part decays by exp(-dt c_s / (2 l0 blend))
+    assert not np.any(np.asarray(t2.reference_position) != np.asarray(t1.reference_position))
+    decay = np.exp(-1e-3 * 2.0 / (2 * 0.02))
+    np.testing.assert_allclose(np.asarray(t2.pnd_offset)[act], decay * held[act], atol=1e-12)
 
 
 def test_a_small_dam_break_flows_across_the_border_conserving_fluid_volume(tmp_path):

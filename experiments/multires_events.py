@@ -1,0 +1,103 @@
+"""Step-by-step events of a multiresolution run (issue 5 diagnosis): where a wall probe jumps, and why.
+
+    python experiments/multires_events.py [--config configs/hydrostatic_multires.yaml] [--set KEY=VALUE ...]
+        [--end 1.0] [--jump 0.03] [--out DIR]
+
+Runs the case one jitted step at a time (not in scan chunks, so its rounding and hence the exact times of the
+events differ slightly from `mpsjax run`) and reports every step at which the first pressure probe changes by more
+than `--jump` x rho g H (reference_height) in one step: whether the border map was rebuilt at that step, how many
+particles changed resolution, and the submerged fluid particle with the lowest n/n0 (more than 2 l0 from every
+wall and 10 % of H under the surface level), with its PND split into real fine, real coarse and fictitious
+neighbours, whether it is a simplified (block representative) particle, and its pressure. Writes
+DIR/multires_events.json with --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from mpsjax.config import load_config  # noqa: E402
+from mpsjax.geometry import FLUID  # noqa: E402
+from mpsjax.model import build_model  # noqa: E402
+from mpsjax.simulate import allocate_neighbors  # noqa: E402
+from mpsjax.step import make_step, row_constants  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default=str(ROOT / "configs" / "hydrostatic_multires.yaml"))
+    ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--end", type=float, default=1.0)
+    ap.add_argument("--jump", type=float, default=0.03, help="probe change per step that counts, in rho g H")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config, args.set + [f"time.end={args.end}"])
+    if not cfg.multires.enabled:
+        raise SystemExit("--config: multires.enabled must be true")
+    if not cfg.probes.pressure:
+        raise SystemExit("--config: needs a pressure probe (the first one is watched)")
+    model, state, params = build_model(cfg)
+    nbrs = allocate_neighbors(model, state)
+    step = jax.jit(make_step(model))
+    rows = row_constants(model)
+    n0, nf = model.c_pnd.n0, model.search.n_fine
+    fluid = np.asarray(model.kind) == FLUID
+    scale = cfg.fluid.density * cfg.fluid.gravity * cfg.reference_height
+    margin, depth = 2 * 2 * cfg.particle_spacing, 0.1 * cfg.reference_height
+
+    @jax.jit
+    def weights(position, table):
+        return model.search.pairs(position, table).weight(rows.re_pnd)
+
+    events, last = [], None
+    for _ in range(int(round(cfg.time.end / cfg.time.dt))):
+        old = nbrs
+        state, nbrs, d = step(state, nbrs, params)
+        probe = float(d.probes[0]) / scale
+        jumped = last is not None and abs(probe - last) > args.jump
+        last = probe
+        if not jumped:
+            continue
+        x, act, p = np.asarray(state.position), np.asarray(state.active), np.asarray(state.pressure)
+        w = np.asarray(weights(state.position, nbrs)) / n0
+        nd = w.sum(axis=1)
+        live = fluid & act
+        level = x[live, 1].max()
+        sub = (live & (x[:, 0] > model.lower[0] + margin) & (x[:, 0] < model.upper[0] - margin)
+               & (x[:, 1] > margin) & (x[:, 1] < level - depth))
+        i = int(np.nonzero(sub)[0][np.argmin(nd[sub])])
+        j = np.asarray(nbrs.idx)[i]
+        n = len(x)
+        parts = {"fine": j < nf, "coarse": (j >= nf) & (j < n), "fictitious": j >= n}
+        ev = {"time": float(d.time), "probe": probe, "map_rebuilt": bool(jnp.any(nbrs.reference_position
+                                                                                != old.reference_position)),
+              "converted": int(d.converted), "lowest": {
+                  "particle": i, "x": float(x[i, 0]), "y": float(x[i, 1]), "resolution": "fine" if i < nf else "coarse",
+                  "simplified": bool(np.asarray(nbrs.simplified)[i]), "pnd": float(nd[i]), "pressure": float(p[i]),
+                  **{k: float(w[i][v].sum()) for k, v in parts.items()}}}
+        events.append(ev)
+        lo = ev["lowest"]
+        print(f"t {ev['time']:.4f} s: probe {probe:.3f} rho g H, map {'rebuilt' if ev['map_rebuilt'] else 'kept'}, "
+              f"{ev['converted']} converted; lowest n/n0 {lo['pnd']:.3f} ({lo['resolution']}"
+              f"{', simplified' if lo['simplified'] else ''}) at ({lo['x']:.4f}, {lo['y']:.4f}) = fine {lo['fine']:.3f}"
+              f" + coarse {lo['coarse']:.3f} + fictitious {lo['fictitious']:.3f}, P {lo['pressure']:.0f} Pa")
+    result = {"config": args.config, "set": args.set, "end": args.end, "jump": args.jump, "events": events}
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "multires_events.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    main()
