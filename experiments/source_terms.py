@@ -4,6 +4,7 @@ PPE source terms, each source one batched Δt sweep (`mpsjax.sweep`).
     python experiments/source_terms.py --l0 0.01 --out experiments/results/source_terms_l0_10mm
     python experiments/source_terms.py --l0 0.01 --out ... --plot-only   # redo figures and tables
     python experiments/source_terms.py --l0 0.005 --sources P-PND-DF --sequential --out ...  # members in turn
+    python experiments/source_terms.py --l0 0.005 --sources O-PND-DF,O-PND --plot-only --out ... --with DIR2
 
 Writes DIR/<source>/summary.csv and member result.h5 files, DIR/source_terms.csv (all rows),
 DIR/source_terms.md (table), DIR/cp_p1.png (Fig. 2 style: Cp(τ) at P1, one row per O-/P- pair, one curve per
@@ -70,7 +71,7 @@ def _num(r: dict, k: str) -> float:
         return float("nan")
 
 
-def _report(out: Path, sources: list[str], l0: float) -> None:
+def _report(out: Path, sources: list[str], l0: float, others: list[Path] = ()) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -79,6 +80,9 @@ def _report(out: Path, sources: list[str], l0: float) -> None:
     rows = _rows(out, sources)
     if not rows:
         raise SystemExit(f"no summaries under {out}")
+    for other in others:  # other sources of the same study from earlier runs (`--with DIR`)
+        rows += [r for r in _rows(Path(other), [s for s in SOURCE_TERMS if s not in sources])]
+    sources = [s for s in SOURCE_TERMS if any(r["source"] == s for r in rows)]
     cols = ["source", "time.dt", "dt_over_l0", "status", "nrmsd", "nrmsd_max", "oscillation", "peak_cp",
             "peak_tau", "impact_tau", "ppe_iterations_mean", "steps", "wall_s"]
     with open(out / "source_terms.csv", "w", newline="") as fh:
@@ -90,7 +94,7 @@ def _report(out: Path, sources: list[str], l0: float) -> None:
              "| source | Δt (s) | Δt/l0 (s/m) | NRMSD | oscillation | peak Cp | peak τ | PPE it | status |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        if r["status"] != "completed":  # say when it stopped, in tau
+        if r["status"] != "completed" and Path(r["result_path"]).is_file():  # say when it stopped, in tau
             a = read_result(r["result_path"]).attrs
             t_stop = _num(r, "steps") * _num(r, "time.dt")
             r["status"] = f"{r['status']} at τ = {t_stop * np.sqrt(a['g'] / a['reference_height']):.2f}"
@@ -107,19 +111,27 @@ def _report(out: Path, sources: list[str], l0: float) -> None:
         o = np.array([_num(r, "oscillation") for r in rs])
         if len(rs) < 2:
             continue
-        span = f" (Δt ≥ {_num(rs[0], 'time.dt'):.1e} s)" if len(rs) < n_dt else ""
+        span = f" ({len(rs)} of {n_dt} Δt)" if len(rs) < n_dt else ""
         lines.append(f"| {source}{span} | {e.max() / e.min():.2f} | {o.max() / o.min():.2f} | "
                      f"{o[0] / o[-1]:.2f} |")
     (out / "source_terms.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
     tau_e, cp_e = load_lobovsky_sensor1()
-    fig, axes = plt.subplots(len(PAIRS), 2, figsize=(12, 7), sharex=True, sharey=True)
-    for i, pair in enumerate(PAIRS):
+    present = {r["source"] for r in rows if Path(r["result_path"]).is_file()}  # curves need the result.h5
+    pairs = [tuple(s for s in pair if s in present) for pair in PAIRS]
+    pairs = [pair for pair in pairs if pair]  # a row per O-/P- pair that was run, a panel per source run
+    width = max(len(pair) for pair in pairs)
+    fig, axes = plt.subplots(len(pairs), width, figsize=(6 * width, 3.5 * len(pairs) + 0.5), sharex=True,
+                             sharey=True, squeeze=False)
+    for i, pair in enumerate(pairs):
+        for j in range(len(pair), width):
+            axes[i, j].axis("off")
         for j, source in enumerate(pair):
             ax = axes[i, j]
             ax.plot(tau_e, cp_e, color="0.55", lw=0.8, label="Lobovsky et al. (2014)")
-            rs = sorted((r for r in rows if r["source"] == source), key=lambda r: -_num(r, "time.dt"))
+            rs = sorted((r for r in rows if r["source"] == source and Path(r["result_path"]).is_file()),
+                        key=lambda r: -_num(r, "time.dt"))
             for r in rs:
                 res = read_result(r["result_path"])
                 a = res.attrs
@@ -130,7 +142,7 @@ def _report(out: Path, sources: list[str], l0: float) -> None:
             ax.set_xlim(1.5, 6.0)
             ax.set_ylim(-0.2, 3.0)
             ax.grid(alpha=0.3)
-            if i == len(PAIRS) - 1:
+            if i == len(pairs) - 1:
                 ax.set_xlabel("τ = t √(g/H)")
             if j == 0:
                 ax.set_ylabel("Cp at P1")
@@ -142,7 +154,8 @@ def _report(out: Path, sources: list[str], l0: float) -> None:
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
     for source in sources:
-        rs = sorted((r for r in rows if r["source"] == source), key=lambda r: _num(r, "time.dt"))
+        rs = sorted((r for r in rows if r["source"] == source and np.isfinite(_num(r, "nrmsd"))),
+                    key=lambda r: _num(r, "time.dt"))  # the members that covered the window
         x = [_num(r, "dt_over_l0") for r in rs]
         style = "--" if source.startswith("O-") else "-"
         ax1.plot(x, [_num(r, "nrmsd") for r in rs], style, marker="o", label=source)
@@ -173,13 +186,16 @@ def main() -> None:
     ap.add_argument("--sequential", action="store_true",
                     help="run the Δt members one after another (cheaper on a CPU: Batched sweeps in the README)")
     ap.add_argument("--plot-only", action="store_true", help="only rebuild the tables and figures")
+    ap.add_argument("--with", dest="others", action="append", default=[], metavar="DIR",
+                    help="add the other sources of an earlier run of the study in DIR to the tables and the "
+                         "NRMSD figure (its summary.csv files; Cp curves only where its result.h5 files are)")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     sources = args.sources.split(",")
     if not args.plot_only:
         _run(args, out)
-    _report(out, sources, args.l0)
+    _report(out, sources, args.l0, [Path(d) for d in args.others])
 
 
 if __name__ == "__main__":
