@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> dict:
     worst = []
     for i in np.nonzero(near)[0][np.argsort(nd[near])][: args.worst]:
         j = idx[i]
-        parts = {"fine": j < nf, "coarse": (j >= nf) & (j < n), "fictitious": (j >= n) & (j < n + n_fict)}
+        parts = multires.slot_kinds(j, nf, n, n_fict)
         row = {"x": float(pos[i, 0]), "y": float(pos[i, 1]), "pnd": float(nd[i]),
                **{k: float(w[i][v].sum() / n0) for k, v in parts.items()},
                "fictitious_unfaded": float(w_raw[i][parts["fictitious"]].sum() / n0)}

@@ -25,6 +25,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from mpsjax import multires  # noqa: E402
 from mpsjax.config import load_config  # noqa: E402
 from mpsjax.geometry import FLUID  # noqa: E402
 from mpsjax.model import build_model  # noqa: E402
@@ -79,7 +80,7 @@ def main(argv: list[str] | None = None) -> dict:
         i = int(np.nonzero(sub)[0][np.argmin(nd[sub])])
         j = np.asarray(nbrs.idx)[i]
         n = len(x)
-        parts = {"fine": j < nf, "coarse": (j >= nf) & (j < n), "fictitious": j >= n}
+        parts = multires.slot_kinds(j, nf, n, nbrs.parents.shape[0])
         ev = {"time": float(d.time), "probe": probe, "map_rebuilt": bool(jnp.any(nbrs.reference_position
                                                                                 != old.reference_position)),
               "converted": int(d.converted), "lowest": {

@@ -4,11 +4,15 @@
     mpsjax sweep [CONFIG] --param KEY=V1,V2,... [--set KEY=VALUE ...] [--out DIR]
     mpsjax calibrate [CONFIG] --data FILE.csv --probe NAME --param KEY --init VALUE --window TAU0,TAU1 --out DIR
     mpsjax plot RESULT.h5
+
+Compiled programs are kept on disk (jax's persistent compilation cache) in `--compile-cache DIR` (default
+$MPSJAX_COMPILE_CACHE, else ~/.cache/mpsjax/xla; `none` turns it off), so a rerun of a case skips the compile.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -205,8 +209,30 @@ def _cmd_plot(args) -> int:
     return 0
 
 
+DEFAULT_COMPILE_CACHE = "~/.cache/mpsjax/xla"
+
+
+def enable_compile_cache(path: str | None) -> str | None:
+    """Keep the compiled step on disk so that a rerun of a case skips its compile (8 of the 15 s a 5 mm dam-break
+    run spends before its first step); returns the folder used, None when off. JAX_COMPILATION_CACHE_DIR wins."""
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return os.environ["JAX_COMPILATION_CACHE_DIR"]
+    path = path if path is not None else os.environ.get("MPSJAX_COMPILE_CACHE", DEFAULT_COMPILE_CACHE)
+    if path.strip().lower() in ("", "none", "off"):
+        return None
+    import jax
+
+    folder = Path(path).expanduser()
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # the small setup programs too
+    return str(folder)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="mpsjax", description="MPS numerical offshore tank in JAX")
+    parser.add_argument("--compile-cache", default=None, metavar="DIR",
+                        help="folder of compiled programs kept between runs (default $MPSJAX_COMPILE_CACHE, else "
+                        f"{DEFAULT_COMPILE_CACHE}; 'none': off)")
     sub = parser.add_subparsers(dest="command", required=True)
     p_run = sub.add_parser("run", help="run a case (default: the Lobovsky dam break)")
     p_run.add_argument("config", nargs="?", default=None, help="YAML case file (default: Lobovsky dam break)")
@@ -251,6 +277,7 @@ def main(argv: list[str] | None = None) -> int:
     p_plot.add_argument("--out", default=None, help="folder for the PNGs (default: beside result.h5)")
     p_plot.set_defaults(func=_cmd_plot)
     args = parser.parse_args(argv)
+    enable_compile_cache(args.compile_cache)
     return args.func(args)
 
 

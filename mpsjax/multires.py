@@ -431,6 +431,13 @@ def fictitious_fade(d: jnp.ndarray, window: tuple[float, float] | None = None) -
     return s * s * (3.0 - 2.0 * s)
 
 
+def slot_kinds(j: np.ndarray, n_fine: int, n: int, n_fictitious: int) -> dict[str, np.ndarray]:
+    """Masks of neighbour slots `j` by what they point at: fine or coarse real particles, or fictitious sites (the
+    padding, j >= n + n_fictitious, in none); splits a row's PND into its parts in the diagnostics."""
+    j = np.asarray(j)
+    return {"fine": j < n_fine, "coarse": (j >= n_fine) & (j < n), "fictitious": (j >= n) & (j < n + n_fictitious)}
+
+
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class Conversion:

@@ -1,17 +1,20 @@
-"""Neighbour search (jax-md cell-list neighbour lists) and the per-pair geometry every operator reads."""
+"""Neighbour search (a sorted cell list, or jax-md's neighbour lists) and the pair geometry every operator reads."""
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax_md import partition, space
 
 from mpsjax.kernel import weight
+
+if TYPE_CHECKING:  # jax-md is imported only for its backend: `import jax_md` takes some 7 s
+    from jax_md import partition
 
 
 @jax.tree_util.register_dataclass
@@ -249,6 +252,8 @@ class NeighborSearch:
         if backend == "cells":
             return cls(origin=origin, box=box, cutoff=cutoff, skin=skin, capacity_multiplier=capacity_multiplier,
                        fn=None, grid=CellGrid.over(box, cutoff + skin))
+        from jax_md import partition, space  # imported here: `import jax_md` takes some 7 s (jax_md.rigid_body)
+
         displacement, _ = space.free()
         fn = partition.neighbor_list(
             displacement,
@@ -268,10 +273,14 @@ class NeighborSearch:
         radius = self.cutoff + self.skin
         cell_cap = max(1, int(np.ceil(_cell_counts(self.grid, np.asarray(x)) * self.capacity_multiplier))
                        + max(0, extra_capacity))
-        probe, _ = build_table(self.grid, x, radius, cell_cap, cell_cap * len(self.grid.shifts))
+
+        def build(width: int):  # jitted: op by op, the build compiles some 140 small programs (8 s at 8 904)
+            return jax.jit(lambda y: build_table(self.grid, y, radius, cell_cap, width))(x)
+
+        probe, _ = build(cell_cap * len(self.grid.shifts))
         densest = int(jnp.max(jnp.sum(probe < x.shape[0], axis=1)))
         width = max(1, min(x.shape[0] - 1, int(densest * self.capacity_multiplier) + extra_capacity))
-        idx, overflow = build_table(self.grid, x, radius, cell_cap, width)
+        idx, overflow = build(width)
         return NeighborTable(idx=idx, reference_position=x, did_buffer_overflow=overflow, cell_capacity=cell_cap)
 
     def pairs(self, position: jnp.ndarray, nbrs) -> Pairs:

@@ -18,7 +18,7 @@ import yaml
 
 from mpsjax.cli import main
 from mpsjax.config import SOURCE_TERMS, load_config
-from mpsjax.io import read_result
+from mpsjax.io import read_result, read_snapshot
 
 HYDROSTATIC = Path(__file__).resolve().parent.parent / "configs" / "hydrostatic.yaml"
 L0 = 0.05  # 0.5 x 0.6 m tank: 10 x 12 cells, 100 fluid particles
@@ -236,3 +236,25 @@ def test_sweep_command_refuses_to_batch_a_model_changing_key(tmp_path, capsys):
     rc = main(["sweep", str(HYDROSTATIC), "--param", "particle_spacing=0.05,0.1", "--batched", *_sets(TINY[1:]),
                "--out", str(tmp_path / "s"), "--quiet"])
     assert rc == 2 and "cannot be batched" in capsys.readouterr().err
+
+
+def test_compile_cache_is_written_and_reused(tmp_path):
+    """`--compile-cache DIR` keeps the compiled step on disk; a second run reads it and gives the same pressures."""
+    import os
+    import subprocess
+    import sys
+
+    cache = tmp_path / "cache"
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    pressures = []
+    for k in range(2):
+        out = tmp_path / f"run{k}"
+        cmd = [sys.executable, "-m", "mpsjax.cli", "--compile-cache", str(cache), "run", str(HYDROSTATIC),
+               *_sets(TINY), "--out", str(out), "--quiet"]
+        subprocess.run(cmd, check=True, env=env, capture_output=True, timeout=600)
+        if k == 0:
+            entries = sorted(p.name for p in cache.iterdir())
+            assert entries, "no compiled program was written to the cache folder"
+        pressures.append(read_snapshot(out / "result.h5", -1)["pressure"])
+    assert sorted(p.name for p in cache.iterdir()) == entries  # the second run compiled nothing new worth keeping
+    np.testing.assert_array_equal(pressures[0], pressures[1])
