@@ -89,13 +89,14 @@ def main() -> None:
     model, state = warm.model, warm.state
     params = make_params(cfg, model.dtype)
     nbrs = allocate_neighbors(model, state)
-    model_after = model
+    model_after, nbrs_after = model, nbrs
     if args.after_set:
         cfg_after = load_config(args.config, [f"particle_spacing={args.l0}", f"time.end={args.warm}", *args.set,
                                               *args.after_set])
         model_after = build_model(cfg_after)[0]
         assert model_after.n_particles == model.n_particles, "--after-set must keep the particle set"
-    after = jax.jit(make_chunk(model_after, args.steps)).lower(state, nbrs, params).compile()
+        nbrs_after = allocate_neighbors(model_after, state)  # its own table: a key may change the table's form
+    after = jax.jit(make_chunk(model_after, args.steps)).lower(state, nbrs_after, params).compile()
     old = nullcontext() if args.rev is None else swapped(args.module, load_revision(args.rev, args.module))
     with old:
         before = jax.jit(make_chunk(model, args.steps)).lower(state, nbrs, params).compile()
@@ -103,10 +104,10 @@ def main() -> None:
     diff = {}
     for r in range(args.rounds):
         outs = {}
-        for name, fn in (("before", before), ("after", after)) if r % 2 == 0 else (("after", after),
-                                                                                    ("before", before)):
+        order = (("before", before, nbrs), ("after", after, nbrs_after))
+        for name, fn, nb in order if r % 2 == 0 else order[::-1]:
             t0 = time.perf_counter()
-            out = jax.block_until_ready(fn(state, nbrs, params))
+            out = jax.block_until_ready(fn(state, nb, params))
             times[name].append((time.perf_counter() - t0) / args.steps * 1e3)
             outs[name] = out
             if bool(np.any(np.asarray(out[2].overflow))):

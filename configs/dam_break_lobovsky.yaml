@@ -28,6 +28,8 @@ pressure:
   preconditioner: multigrid    # multigrid (cell-aggregation V-cycle, ~7x fewer iterations here) | jacobi
 neighbors:
   backend: cells               # cells (mpsjax sorted cell list) | jax-md (jax-md partition.neighbor_list)
+  skin: 0.45                   # extra search radius, l0: the table is kept until a particle moved skin/2
+  near_table: true             # a second table within re_pnd/re_grad + skin for the short-range operators
 probes:
   pressure:                    # Lobovsky's sensors on the far wall x = 1.61 m; P1 has experimental data
     - {name: P1, position: [1.61, 0.003], reference: lobovsky2014_H300_sensor1.csv}

@@ -17,6 +17,8 @@ time:
 pressure:
   source: P-PND-DF             # O-PND | P-PND | O-PND-DF | P-PND-DF (report Eqs. 1-4)
   c_s: 2.0                     # propagation speed of P-PND / P-PND-DF, m/s
+neighbors:
+  skin: 0.6                    # l0; the single-resolution default is 0.45, the border-map results used 0.6
 multires:
   enabled: true
   fine_region: [-.inf, -.inf, 0.3, .inf]   # fine where x < 0.3 m (a half-plane), coarse elsewhere

@@ -135,7 +135,9 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
     else:
         search = NeighborSearch.create(lower, upper, cutoff=c_lap.re, skin=cfg.neighbors.skin * l0,
                                        capacity_multiplier=cfg.neighbors.capacity_multiplier,
-                                       backend=cfg.neighbors.backend)
+                                       backend=cfg.neighbors.backend,
+                                       near_cutoff=(max(c_pnd.re, c_grad.re, cfg.collision.distance * l0)
+                                                    if cfg.neighbors.near_table else None))
     mg = None
     if cfg.pressure.preconditioner == "multigrid":  # multiresolution: coarse rows reach twice as far
         m = cfg.multigrid

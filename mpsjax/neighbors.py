@@ -98,13 +98,28 @@ class NeighborTable:
     reference_position: jnp.ndarray  # (N, d) positions the table was built at (search-box coordinates)
     did_buffer_overflow: jnp.ndarray  # bool: a row had more than K neighbours or a cell more than its capacity
     cell_capacity: int
+    near: jnp.ndarray | None = None  # (N, Kn) the slots of idx within near_cutoff + skin at the build, or None
 
     def set(self, **changes) -> NeighborTable:
         return dataclasses.replace(self, **changes)
 
 
-jax.tree_util.register_dataclass(NeighborTable, data_fields=["idx", "reference_position", "did_buffer_overflow"],
-                                 meta_fields=["cell_capacity"])
+jax.tree_util.register_dataclass(NeighborTable, data_fields=["idx", "reference_position", "did_buffer_overflow",
+                                                             "near"], meta_fields=["cell_capacity"])
+
+
+def near_rows(x: jnp.ndarray, idx: jnp.ndarray, radius: float, width: int):
+    """The slots of table `idx` closer than `radius` at positions x, packed in order into `width` slots (jittable);
+    returns (near, overflow). Valid as long as the table is: moves below skin/2 keep every pair that comes within
+    radius - skin inside it."""
+    n = x.shape[0]
+    d2 = None
+    for a in range(x.shape[1]):
+        xa = jnp.concatenate([x[:, a], jnp.zeros(1, x.dtype)])[idx] - x[:, a, None]
+        d2 = xa * xa if d2 is None else d2 + xa * xa
+    keep = (idx < n) & (d2 < radius * radius)
+    (near,), total = compact_rows(keep, width, idx, fill=(n,))
+    return near, total > width
 
 
 @dataclass(frozen=True)
@@ -240,18 +255,20 @@ class NeighborSearch:
     capacity_multiplier: float
     fn: object  # jax-md NeighborListFns (backend jax-md) or None
     grid: CellGrid | None = None  # backend cells
+    near_cutoff: float | None = None  # backend cells: also keep the sub-table of pairs within this + skin
 
     @classmethod
     def create(
         cls, lower: np.ndarray, upper: np.ndarray, cutoff: float, skin: float, capacity_multiplier: float,
-        backend: str = "cells",
+        backend: str = "cells", near_cutoff: float | None = None,
     ) -> NeighborSearch:
         margin = cutoff + skin
         origin = np.asarray(lower, np.float64) - margin
         box = np.asarray(upper, np.float64) - origin + margin
         if backend == "cells":
             return cls(origin=origin, box=box, cutoff=cutoff, skin=skin, capacity_multiplier=capacity_multiplier,
-                       fn=None, grid=CellGrid.over(box, cutoff + skin))
+                       fn=None, grid=CellGrid.over(box, cutoff + skin),
+                       near_cutoff=near_cutoff if near_cutoff is not None and near_cutoff < cutoff else None)
         from jax_md import partition, space  # imported here: `import jax_md` takes some 7 s (jax_md.rigid_body)
 
         displacement, _ = space.free()
@@ -281,11 +298,25 @@ class NeighborSearch:
         densest = int(jnp.max(jnp.sum(probe < x.shape[0], axis=1)))
         width = max(1, min(x.shape[0] - 1, int(densest * self.capacity_multiplier) + extra_capacity))
         idx, overflow = build(width)
-        return NeighborTable(idx=idx, reference_position=x, did_buffer_overflow=overflow, cell_capacity=cell_cap)
+        near = None
+        if self.near_cutoff is not None:
+            r_near = self.near_cutoff + self.skin
+            probe, _ = jax.jit(lambda y, i: near_rows(y, i, r_near, i.shape[1]))(x, idx)
+            densest = int(jnp.max(jnp.sum(probe < x.shape[0], axis=1)))
+            width_near = max(1, min(idx.shape[1], int(densest * self.capacity_multiplier) + extra_capacity))
+            near, short = jax.jit(lambda y, i: near_rows(y, i, r_near, width_near))(x, idx)
+            overflow = overflow | short
+        return NeighborTable(idx=idx, reference_position=x, did_buffer_overflow=overflow, cell_capacity=cell_cap,
+                             near=near)
 
     def pairs(self, position: jnp.ndarray, nbrs) -> Pairs:
         """Pair geometry of the table at `position`."""
         return pair_geometry(position, nbrs.idx)
+
+    def near_pairs(self, position: jnp.ndarray, nbrs) -> Pairs | None:
+        """Pair geometry of the near sub-table (pairs within near_cutoff), None where the table has none."""
+        near = getattr(nbrs, "near", None)
+        return None if near is None else pair_geometry(position, near)
 
     def update(self, position: jnp.ndarray, nbrs):
         """Keep the table while every particle moved less than skin/2 since it was built, else rebuild (jittable)."""
@@ -296,7 +327,12 @@ class NeighborSearch:
 
         def rebuild(nb):
             idx, overflow = build_table(self.grid, x, radius, nb.cell_capacity, nb.idx.shape[1])
-            return nb.set(idx=idx, reference_position=x, did_buffer_overflow=nb.did_buffer_overflow | overflow)
+            near = nb.near
+            if near is not None:
+                near, short = near_rows(x, idx, self.near_cutoff + self.skin, near.shape[1])
+                overflow = overflow | short
+            return nb.set(idx=idx, reference_position=x, did_buffer_overflow=nb.did_buffer_overflow | overflow,
+                          near=near)
 
         return jax.lax.cond(moved_past_half_skin(x, nbrs.reference_position, self.skin), rebuild, lambda nb: nb,
                             nbrs)

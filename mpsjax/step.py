@@ -70,6 +70,8 @@ class PressureProblem:
     unknown: jnp.ndarray
     carrier_j: jnp.ndarray
     preconditioner: multigrid.Hierarchy | None = None  # kept or rebuilt at this step (None: built in the solve)
+    near: object = None  # pair geometry at r* of the near sub-table (short-range operators), None: use `pairs`
+    carrier_near: jnp.ndarray | None = None  # non-dummy mask of its slots
 
 
 class Stages(NamedTuple):
@@ -157,6 +159,12 @@ def make_substages(model: Model) -> Stages:
     col = cfg.collision
     collision_distance = col.distance * (l0[:, None] if model.multires else l0)
     geometry = model.search.pairs
+    near_geometry = getattr(model.search, "near_pairs", None)
+
+    def near(position, nbrs, full=None):
+        """Pairs of the near sub-table (PND, divergence, collision, gradient), or `full` where there is none."""
+        pn = None if near_geometry is None else near_geometry(position, nbrs)
+        return full if pn is None else pn
     hydrostatic_dummies = pc.dummy_term == "hydrostatic"
     lower = jnp.asarray(model.lower, dtype)
     upper = jnp.asarray(model.upper, dtype)
@@ -175,7 +183,7 @@ def make_substages(model: Model) -> Stages:
         dt = params.dt
         moving = fluid & live(state)
         pt = geometry(state.position, nbrs)
-        n_t = number_density(pt.weight(re_n)) if source.pnd == "n^t" else None
+        n_t = number_density(near(state.position, nbrs, pt).weight(re_n)) if source.pnd == "n^t" else None
         visc = params.viscosity * laplacian(state.velocity, pt, pt.weight(re_l), n0_l, lam0)
         u_star = jnp.where(moving[:, None], state.velocity + dt * (visc + gravity_vector(params)), state.velocity)
         r_star = jnp.where(moving[:, None], state.position + dt * u_star, state.position)
@@ -188,14 +196,15 @@ def make_substages(model: Model) -> Stages:
         u_star = pred.u_star
         here = live(state)
         ps = geometry(pred.r_star, nbrs)
+        pn = near(pred.r_star, nbrs, ps)
         if col.enabled:
             fraction = 1.0 if col.duration == "step" else jnp.minimum(1.0, params.c_s * params.dt / l0)
-            u_star = collide(u_star, ps, fluid & here, collision_distance, col.restitution, fraction)
-        n_star = number_density(ps.weight(re_n))
+            u_star = collide(u_star, pn, fluid & here, collision_distance, col.restitution, fraction)
+        n_star = number_density(pn.weight(re_n))
         surface = model.is_surface(n_star, neighbour_count(ps, re_l)) & carrier & here
         unknown = carrier & here & ~surface
         n_src = n_star if source.pnd == "n*" else pred.n_t
-        div = divergence(u_star, ps, ps.weight(re_g), n0_g) if source.uses_divergence else None
+        div = divergence(u_star, pn, pn.weight(re_g), n0_g) if source.uses_divergence else None
         s = source(params, l0, n_src, n0_n, div)
         shift = source.compressibility_shift(params, l0)
         system, carrier_j, w_l = assemble_pressure(model, rows, ps, nbrs, unknown, shift)
@@ -209,8 +218,10 @@ def make_substages(model: Model) -> Stages:
             k = jax.lax.stop_gradient(system)
             hier = multigrid.refreshed(model.multigrid, hier, state.step, refresh,
                                        jax.lax.stop_gradient(pred.r_star), k.idx, k.offdiag, k.diag, k.unknown)
+        carrier_near = None if pn is ps else pn.neighbour_values(carrier, fill=False)
         return PressureProblem(system=system, rhs=f, pairs=ps, u_star=u_star, r_star=pred.r_star,
-                               surface=surface, unknown=unknown, carrier_j=carrier_j, preconditioner=hier)
+                               surface=surface, unknown=unknown, carrier_j=carrier_j, preconditioner=hier,
+                               near=None if pn is ps else pn, carrier_near=carrier_near)
 
     pressure_solve = make_pressure_solve(model)
 
@@ -225,8 +236,8 @@ def make_substages(model: Model) -> Stages:
     def correct(state: ParticleState, prob: PressureProblem, p, info, nbrs, params: Params):
         """Corrector with the minimum-pressure gradient (dummies excluded), failure flags and diagnostics."""
         dt, rho = params.dt, params.density
-        ps = prob.pairs
-        w_g = jnp.where(prob.carrier_j, ps.weight(re_g), 0.0)
+        ps, carrier_j = (prob.pairs, prob.carrier_j) if prob.near is None else (prob.near, prob.carrier_near)
+        w_g = jnp.where(carrier_j, ps.weight(re_g), 0.0)
         if pc.gradient == "plain":
             p_ref = p
         else:

@@ -98,3 +98,69 @@ def test_compact_rows_packs_kept_entries_in_order_and_reports_the_largest_count(
         assert np.array_equal(got[: len(want)], want) and np.all(got[len(want):] == -1)
         assert np.allclose(np.asarray(v[r])[: len(want)], values[r][keep[r]][:width])
 
+
+
+@pytest.mark.parametrize("amount", [0.0, 0.4])
+def test_near_table_holds_exactly_the_short_range_pairs_at_the_build(models, amount):
+    """The near sub-table is the pairs closer than near_cutoff + skin at the build positions, in table order."""
+    cells, _, state = models
+    search = cells.search
+    assert search.near_cutoff is not None and search.near_cutoff < search.cutoff
+    x = _scrambled(cells, state, amount * cells.l0)
+    nb = search.allocate(x)
+    n = x.shape[0]
+    assert not bool(nb.did_buffer_overflow) and nb.near.shape[1] < nb.idx.shape[1]
+    d = np.linalg.norm(np.asarray(x)[:, None] - np.asarray(x)[None], axis=-1)
+    radius = search.near_cutoff + search.skin
+    idx, near = np.asarray(nb.idx), np.asarray(nb.near)
+    for i in range(n):
+        row = idx[i][idx[i] < n]
+        want = row[d[i, row] < radius]
+        assert np.array_equal(near[i][: len(want)], want) and np.all(near[i][len(want):] == n)
+
+
+def test_near_table_follows_the_table_and_keeps_every_close_pair_until_the_rebuild(models):
+    cells, _, state = models
+    search = cells.search
+    nb = search.allocate(state.position)
+    update = jax.jit(search.update)
+    n = state.position.shape[0]
+    x = np.asarray(state.position)
+    fluid = np.asarray(cells.kind == 0)
+    rng = np.random.default_rng(1)
+    for k in range(6):  # moves just under skin/2 each, so the table is kept or rebuilt in turn
+        step = rng.uniform(-1, 1, x.shape) * (0.49 * search.skin / np.sqrt(2))
+        x = x + np.where(fluid[:, None], step, 0.0)
+        nb = update(jnp.asarray(x), nb)
+        assert not bool(nb.did_buffer_overflow)
+        d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+        near = _rows(nb.near, n)
+        close = [set(np.nonzero((row < search.near_cutoff) & (np.arange(n) != i))[0].tolist())
+                 for i, row in enumerate(d)]
+        assert all(c <= s for c, s in zip(close, near, strict=True)), f"a close pair is missing after move {k}"
+        assert all(s <= t for s, t in zip(near, _rows(nb.idx, n), strict=True))
+
+
+def test_overflow_of_the_near_table_is_flagged(models):
+    cells, _, state = models
+    search = cells.search
+    nb = search.allocate(state.position)
+    n = state.position.shape[0]
+    densest = int(jnp.max(jnp.sum(nb.near < n, axis=1)))
+    exact = dataclasses.replace(search, capacity_multiplier=1.0)
+    assert exact.allocate(state.position).near.shape[1] == densest
+    short = nb.set(near=nb.near[:, : densest - 1])
+    assert bool(search.rebuild(state.position, short).did_buffer_overflow)
+
+
+def test_step_with_the_near_table_equals_the_step_without():
+    """The short-range operators read the near sub-table; the particles and pressures stay the same to rounding."""
+    from mpsjax.simulate import run
+
+    over = ["time.end=0.02", "time.output_every=0.01"]
+    with_near = run(load_config(MINI, over)).state
+    without = run(load_config(MINI, [*over, "neighbors.near_table=false"])).state
+    scale = float(jnp.max(without.pressure))
+    assert scale > 100.0  # the column is loaded
+    np.testing.assert_allclose(np.asarray(with_near.pressure), np.asarray(without.pressure), rtol=0, atol=1e-9 * scale)
+    np.testing.assert_allclose(np.asarray(with_near.position), np.asarray(without.position), rtol=0, atol=1e-12)
