@@ -213,8 +213,9 @@ DEFAULT_COMPILE_CACHE = "~/.cache/mpsjax/xla"
 
 
 def enable_compile_cache(path: str | None) -> str | None:
-    """Keep the compiled step on disk so that a rerun of a case skips its compile (8 of the 15 s a 5 mm dam-break
-    run spends before its first step); returns the folder used, None when off. JAX_COMPILATION_CACHE_DIR wins."""
+    """Keep the compiled programs on disk so that a rerun of a case skips their compile (about 10 of the 17 s to
+    the end of a 5 mm dam break's first 40 steps); returns the folder used, None when off. JAX_COMPILATION_CACHE_DIR
+    wins."""
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return os.environ["JAX_COMPILATION_CACHE_DIR"]
     path = path if path is not None else os.environ.get("MPSJAX_COMPILE_CACHE", DEFAULT_COMPILE_CACHE)
