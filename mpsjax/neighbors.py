@@ -108,16 +108,21 @@ jax.tree_util.register_dataclass(NeighborTable, data_fields=["idx", "reference_p
                                                              "near"], meta_fields=["cell_capacity"])
 
 
+def _squared_distances(queries: jnp.ndarray, points: jnp.ndarray, cand: jnp.ndarray) -> jnp.ndarray:
+    """|points[cand] - query|^2 for (Q, C) candidate indices into points (index len(points) reads the origin)."""
+    d2 = None
+    for a in range(queries.shape[1]):
+        xa = jnp.concatenate([points[:, a], jnp.zeros(1, points.dtype)])[cand] - queries[:, a, None]
+        d2 = xa * xa if d2 is None else d2 + xa * xa
+    return d2
+
+
 def near_rows(x: jnp.ndarray, idx: jnp.ndarray, radius: float, width: int):
     """The slots of table `idx` closer than `radius` at positions x, packed in order into `width` slots (jittable);
     returns (near, overflow). Valid as long as the table is: moves below skin/2 keep every pair that comes within
     radius - skin inside it."""
     n = x.shape[0]
-    d2 = None
-    for a in range(x.shape[1]):
-        xa = jnp.concatenate([x[:, a], jnp.zeros(1, x.dtype)])[idx] - x[:, a, None]
-        d2 = xa * xa if d2 is None else d2 + xa * xa
-    keep = (idx < n) & (d2 < radius * radius)
+    keep = (idx < n) & (_squared_distances(x, x, idx) < radius * radius)
     (near,), total = compact_rows(keep, width, idx, fill=(n,))
     return near, total > width
 
@@ -215,10 +220,7 @@ def build_pairs(grid: CellGrid, queries: jnp.ndarray, points: jnp.ndarray, radiu
     inside = jnp.all((around >= 0) & (around < jnp.asarray(grid.shape, jnp.int32)), axis=-1)
     around_flat = jnp.ravel_multi_index(tuple(jnp.moveaxis(around, -1, 0)), grid.shape, mode="clip")
     cand = table[jnp.where(inside, around_flat, n_cells)].reshape(n, -1)
-    d2 = None
-    for a in range(d):
-        xa = jnp.concatenate([points[:, a], jnp.zeros(1, points.dtype)])[cand] - queries[:, a, None]
-        d2 = xa * xa if d2 is None else d2 + xa * xa
+    d2 = _squared_distances(queries, points, cand)
     r2 = jnp.asarray(radius) ** 2
     keep = (d2 < (r2[:, None] if r2.ndim == 1 else r2)) & (cand < m)
     if self_index is not None:
@@ -294,17 +296,19 @@ class NeighborSearch:
         def build(width: int):  # jitted: op by op, the build compiles some 140 small programs (8 s at 8 904)
             return jax.jit(lambda y: build_table(self.grid, y, radius, cell_cap, width))(x)
 
-        probe, _ = build(cell_cap * len(self.grid.shifts))
-        densest = int(jnp.max(jnp.sum(probe < x.shape[0], axis=1)))
-        width = max(1, min(x.shape[0] - 1, int(densest * self.capacity_multiplier) + extra_capacity))
-        idx, overflow = build(width)
+        def sized(probe: jnp.ndarray, most: int) -> int:  # slots for the densest row of a roomy probe table
+            densest = int(jnp.max(jnp.sum(probe < x.shape[0], axis=1)))
+            return max(1, min(most, int(densest * self.capacity_multiplier) + extra_capacity))
+
+        idx, overflow = build(sized(build(cell_cap * len(self.grid.shifts))[0], x.shape[0] - 1))
         near = None
         if self.near_cutoff is not None:
             r_near = self.near_cutoff + self.skin
-            probe, _ = jax.jit(lambda y, i: near_rows(y, i, r_near, i.shape[1]))(x, idx)
-            densest = int(jnp.max(jnp.sum(probe < x.shape[0], axis=1)))
-            width_near = max(1, min(idx.shape[1], int(densest * self.capacity_multiplier) + extra_capacity))
-            near, short = jax.jit(lambda y, i: near_rows(y, i, r_near, width_near))(x, idx)
+
+            def pack(width: int):
+                return jax.jit(lambda y, i: near_rows(y, i, r_near, width))(x, idx)
+
+            near, short = pack(sized(pack(idx.shape[1])[0], idx.shape[1]))
             overflow = overflow | short
         return NeighborTable(idx=idx, reference_position=x, did_buffer_overflow=overflow, cell_capacity=cell_cap,
                              near=near)

@@ -161,7 +161,7 @@ def make_substages(model: Model) -> Stages:
     geometry = model.search.pairs
     near_geometry = getattr(model.search, "near_pairs", None)
 
-    def near(position, nbrs, full=None):
+    def near(position, nbrs, full):
         """Pairs of the near sub-table (PND, divergence, collision, gradient), or `full` where there is none."""
         pn = None if near_geometry is None else near_geometry(position, nbrs)
         return full if pn is None else pn
