@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -120,7 +121,8 @@ def main() -> None:
                     "ppe_iterations_before": float(np.mean(np.asarray(db.ppe_iterations))),
                     "ppe_iterations_after": float(np.mean(np.asarray(da.ppe_iterations)))}
     res = {"date": date.today().isoformat(), "machine": f"{platform.machine()} {platform.processor()}".strip(),
-           "cpus": jax.local_device_count(), "rev": args.rev, "module": args.module, "after_set": args.after_set,
+           "devices": jax.local_device_count(), "cores": os.cpu_count(),
+           "rev": args.rev, "module": args.module, "after_set": args.after_set,
            "l0": args.l0,
            "n_particles": model.n_particles, "warm_s": args.warm, "steps": args.steps,
            "ms_per_step": {k: v for k, v in times.items()},

@@ -5,8 +5,9 @@
 Runs the case to `--warm` s (`simulate.run`), then times, each jitted alone on that state (median of
 `--repeat` calls, compile excluded): the four stages of `step.make_substages` and, inside them, the pair
 geometry at r*, PND, neighbour count, divergence, collision, the multigrid hierarchy build, one V-cycle, one
-PPE matrix-vector product and one bare gather over the neighbour table. `benchmarks/run.py` gives the stage
-table per size; this script splits the stages of one size. Prints and writes DIR/stage_breakdown.json.
+PPE matrix-vector product and one bare gather over the neighbour table, and the V-cycle with a `Coupling` (one
+fine product fewer) and the coupling's own cost. `benchmarks/run.py` gives the stage table per size; this script
+splits the stages of one size. Prints and writes DIR/stage_breakdown.json.
 """
 
 from __future__ import annotations
@@ -82,6 +83,15 @@ def main() -> None:
         t("PPE/hierarchy build", build, k, prob.r_star)
         t("PPE/V-cycle", lambda h, s, r: multigrid.make_preconditioner(layout, h, s.matvec, s.diag, s.unknown)(r),
           hier, k, prob.rhs)
+
+        def coupling(h, s):
+            return multigrid.coupling(layout, h, s.idx, s.offdiag, s.diag, s.unknown)
+
+        cpl = jax.jit(coupling)(hier, k)
+        t("PPE/coupling K P", coupling, hier, k)
+        t("PPE/V-cycle, coupled", lambda h, c, s, r: multigrid.make_preconditioner(layout, h, s.matvec, s.diag,
+                                                                                    s.unknown, c)(r),
+          hier, cpl, k, prob.rhs)
     res = {"date": date.today().isoformat(), "machine": f"{platform.machine()} {platform.processor()}".strip(),
            "l0": args.l0, "warm_s": args.warm, "set": args.set, "n_particles": model.n_particles,
            "table_slots": int(nbrs.idx.shape[1]), "ppe_iterations": int(info.iterations),

@@ -156,6 +156,9 @@ class MultigridConfig:
     coarsest: int = _spec(10, lo=1, hi=2000, doc="cells at most on the coarsest level (solved exactly)")
     refresh: int = _spec(10, lo=1, hi=10000, doc="steps between rebuilds of the hierarchy (1 = every step; "
                          "the preconditioner only: the pressure keeps the PCG tolerance)")
+    coupled: bool = _spec(True, doc="residual after the coarse correction from K P in stencil form: one "
+                                    "fine-level product fewer per V-cycle, the same cycle to rounding (single "
+                                    "resolution; false: from a product)")
 
 
 @dataclass(frozen=True)

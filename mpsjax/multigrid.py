@@ -6,8 +6,10 @@ the particle matrix by segment sums every step, and stored as a (2m+1)^d stencil
 Coarser levels aggregate 2^d cells (Galerkin again, now a 3^d stencil) until at most `coarsest` cells remain,
 which are solved exactly (dense inverse from a Cholesky factor). Smoothing is damped Jacobi, the same number of
 sweeps before and after the coarse correction, so the cycle is a symmetric positive definite preconditioner for
-CG. Grid cells without unknowns are identity rows that never receive a residual. Everything has a static
-shape, so the cycle runs under jit, vmap (batched sweeps) and inside `custom_linear_solve`.
+CG. Grid cells without unknowns are identity rows that never receive a residual. Everything has a static shape,
+so the cycle runs under jit, vmap (batched sweeps) and inside `custom_linear_solve`. With a `Coupling` (K P of
+the step in stencil form, `coupling`), the residual after the coarse correction comes from K x + (K P) e instead
+of a new product K (x + P e): one fine-level product fewer per cycle.
 """
 
 from __future__ import annotations
@@ -50,16 +52,20 @@ class MultigridLayout:
     sweeps: int  # smoothing sweeps before and after each coarse correction
     coarse_map: tuple  # numpy (rows, cols, stencil slot) of the coarsest level's dense matrix
     symmetric: bool = True  # K symmetric (single resolution): coarsest inverse from Cholesky, else from LU
+    coupled: bool = False  # residual after the coarse correction from K P in stencil form (`Coupling`)
 
 
 def make_layout(origin: np.ndarray, box: np.ndarray, l0: float, re_lap: float, cell: float = 4.0,
-                coarsest: int = 10, omega: float = 0.8, sweeps: int = 1, symmetric: bool = True) -> MultigridLayout:
+                coarsest: int = 10, omega: float = 0.8, sweeps: int = 1, symmetric: bool = True,
+                coupled: bool = False) -> MultigridLayout:
     """Grid levels over the box [origin, origin + box]: cells of side `cell` l0, then 2^d aggregation.
 
     `re_lap` is the longest reach of a matrix row; `symmetric=False` (multiresolution) inverts the coarsest
-    level by LU, and the cycle is then a preconditioner for GMRES rather than CG."""
+    level by LU, and the cycle is then a preconditioner for GMRES rather than CG. `coupled` asks the steps
+    for a `Coupling` with the hierarchy (K of the form diag - offdiag over the table only)."""
     h = cell * l0
     shape = tuple(int(math.ceil(b / h)) for b in np.asarray(box))
+    coupled = coupled and max(shape) < 2 ** (_field_bits(len(shape)) - 1)  # packed cell codes (`pack_cells`)
     levels = [GridLevel(shape, int(math.ceil(re_lap / h - 1e-12)))]
     while levels[-1].size > coarsest:
         levels.append(GridLevel(tuple((s + 1) // 2 for s in levels[-1].shape), 1))
@@ -75,7 +81,7 @@ def make_layout(origin: np.ndarray, box: np.ndarray, l0: float, re_lap: float, c
                 slots.append(s)
     coarse_map = (np.array(rows), np.array(cols), np.array(slots))
     return MultigridLayout(origin=np.asarray(origin, np.float64), h=h, levels=tuple(levels), omega=omega,
-                           sweeps=sweeps, coarse_map=coarse_map, symmetric=symmetric)
+                           sweeps=sweeps, coarse_map=coarse_map, symmetric=symmetric, coupled=coupled)
 
 
 def _stencil_apply(a: jnp.ndarray, x: jnp.ndarray, level: GridLevel) -> jnp.ndarray:
@@ -115,6 +121,7 @@ class Hierarchy:
     """Per-step numeric part: cell of every unknown particle, grid stencils and the coarsest inverse."""
 
     cell: jnp.ndarray  # (N,) flat level-1 cell of each unknown particle, level-1 size for the others
+    anchor: jnp.ndarray  # (N,) level-1 cell of every particle at the build, packed (`pack_cells`; `Coupling`)
     stencils: tuple  # per grid level, shape + (S,)
     coarse_inverse: jnp.ndarray  # inverse of the coarsest level (dense, from its Cholesky factor)
     built: jnp.ndarray  # () int: the step it was built at (a hierarchy carried between steps ages)
@@ -124,21 +131,107 @@ def placeholder(layout: MultigridLayout, n: int, dtype) -> Hierarchy:
     """An empty hierarchy of the right shapes for N particles, old enough to be rebuilt at the first step."""
     stencils = tuple(jnp.zeros(lv.shape + (len(lv.offsets),), dtype) for lv in layout.levels)
     size = layout.levels[-1].size
-    return Hierarchy(cell=jnp.full(n, layout.levels[0].size, jnp.int32), stencils=stencils,
+    return Hierarchy(cell=jnp.full(n, layout.levels[0].size, jnp.int32), anchor=jnp.full(n, _UNKNOWN_NOT, jnp.int32),
+                     stencils=stencils,
                      coarse_inverse=jnp.zeros((size, size), dtype), built=jnp.asarray(-(2**30), jnp.int32))
 
 
 def refreshed(layout: MultigridLayout, hier: Hierarchy, step: jnp.ndarray, every: int, position: jnp.ndarray,
-              idx: jnp.ndarray, offdiag: jnp.ndarray, diag: jnp.ndarray, unknown: jnp.ndarray) -> Hierarchy:
-    """`hier` while it is younger than `every` steps, else a new one built from K at `step` (a real branch).
+              idx: jnp.ndarray, offdiag: jnp.ndarray, diag: jnp.ndarray,
+              unknown: jnp.ndarray) -> tuple[Hierarchy, Coupling | None]:
+    """`hier` while it is younger than `every` steps, else a new one built from K at `step` (a real branch), and
+    with `layout.coupled` this step's `Coupling` to it (else None).
 
     A hierarchy a few steps old is still a symmetric positive definite preconditioner (the smoothing uses the
     current K, the coarse levels the older one) and converges as fast: PCG iterations at tolerance 1e-4 in the
-    5 mm dam break were the same rebuilding every step and every 10, 20 or 40 steps (`multigrid.refresh`)."""
+    5 mm dam break were the same rebuilding every step and every 10, 20 or 40 steps (`multigrid.refresh`).
+    A coupled hierarchy is also rebuilt when a pair of K reaches past the stencil of the cells its particles
+    had at the build; built at this step's positions, every pair of K fits (re_lap <= radius x cell)."""
     def rebuild(_):
-        return build(layout, position, idx, offdiag, diag, unknown, built=step)
+        new = build(layout, position, idx, offdiag, diag, unknown, built=step)
+        return new, (coupling(layout, new, idx, offdiag, diag, unknown) if layout.coupled else None)
 
-    return jax.lax.cond(step - hier.built >= every, rebuild, lambda h: h, hier)
+    old = coupling(layout, hier, idx, offdiag, diag, unknown) if layout.coupled else None
+    due = step - hier.built >= every
+    if old is not None:
+        due = due | ~old.exact
+    return jax.lax.cond(due, rebuild, lambda _: (hier, old), None)
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Coupling:
+    """K U P of one step in stencil form (U P: the prolongation onto this step's unknowns): row i's coefficients
+    on the level-1 cells around the cell i had at the hierarchy's build, so that K U P e costs a gather of
+    (2 radius + 1)^d cell values per particle instead of a product over the neighbour table."""
+
+    coef: jnp.ndarray  # (S, N) coefficient of row i on the cell at stencil offset s from its anchor
+    base: jnp.ndarray  # (N,) flat index of the anchor cell in the level-1 grid padded by the radius
+    exact: jnp.ndarray  # () bool: every pair of K fits the stencil (else K U P is not exact: rebuild)
+
+
+_UNKNOWN_NOT = 1 << 30  # packed cell code of a particle that was not an unknown at the build
+
+
+def _field_bits(d: int) -> int:
+    return 30 // d
+
+
+def pack_cells(ci: jnp.ndarray) -> jnp.ndarray:
+    """(N, d) cell coordinates -> one int32 per particle, 30 // d bits per axis (first axis highest), so that the
+    difference of two codes holds the coordinate differences field by field (axes shorter than 2^(bits - 1))."""
+    b = _field_bits(ci.shape[1])
+    code = jnp.zeros(ci.shape[0], jnp.int32)
+    for k in range(ci.shape[1]):
+        code = (code << b) | ci[:, k].astype(jnp.int32)
+    return code
+
+
+def coupling(layout: MultigridLayout, hier: Hierarchy, idx: jnp.ndarray, offdiag: jnp.ndarray, diag: jnp.ndarray,
+             unknown: jnp.ndarray) -> Coupling:
+    """K U P for K = diag - offdiag over `idx` and the cells of `hier`: one integer gather of the packed cells over
+    the table (their differences decode by shifts, no division) and one segment sum of K's coefficients into
+    (particle, stencil slot) bins, as in `build`."""
+    lv = layout.levels[0]
+    r = lv.radius
+    width = 2 * r + 1
+    d = len(lv.shape)
+    b = _field_bits(d)
+    half, mask = 1 << (b - 1), (1 << b) - 1
+    n_slots = width**d
+    n = idx.shape[0]
+    own = hier.anchor
+    code_j = jnp.concatenate([own, jnp.full(1, _UNKNOWN_NOT, own.dtype)])[idx]
+    w = jnp.where(code_j < _UNKNOWN_NOT, -offdiag, 0.0)  # j's prolongation is zero off the build's unknowns
+    # row anchors: the build's cell of every particle (unknown then or not), unpacked
+    mine = own & (_UNKNOWN_NOT - 1)
+    ci = [(mine >> (b * (d - 1 - k))) & mask for k in range(d)]
+    shifted = (code_j & (_UNKNOWN_NOT - 1)) - mine[:, None] + sum(half << (b * k) for k in range(d))
+    slot = jnp.zeros(idx.shape, jnp.int32)
+    far = jnp.zeros(idx.shape, bool)
+    for k in range(d):
+        o = ((shifted >> (b * (d - 1 - k))) & mask) - half
+        far = far | (jnp.abs(o) > r)
+        slot = slot * width + jnp.clip(o, -r, r) + r
+    seg = (jnp.arange(n, dtype=jnp.int32)[:, None] * n_slots + slot).ravel()
+    coef = jax.ops.segment_sum(w.ravel(), seg, num_segments=n * n_slots).reshape(n, n_slots)
+    coef = coef.at[:, n_slots // 2].add(jnp.where(unknown & (hier.cell < lv.size), diag, 0.0))
+    padded = tuple(s + 2 * r for s in lv.shape)
+    base = jnp.ravel_multi_index(tuple(c + r for c in ci), padded, mode="clip").astype(jnp.int32)
+    return Coupling(coef=coef.T, base=base, exact=~jnp.any(far & (w != 0)))
+
+
+def apply_coupling(layout: MultigridLayout, cpl: Coupling, e: jnp.ndarray) -> jnp.ndarray:
+    """K U P e for a level-1 grid vector e (of shape levels[0].shape)."""
+    lv = layout.levels[0]
+    r = lv.radius
+    padded = tuple(s + 2 * r for s in lv.shape)
+    ep = jnp.pad(e, r).ravel()
+    strides = np.cumprod((1,) + padded[:0:-1])[::-1]
+    y = jnp.zeros(cpl.base.shape, e.dtype)
+    for s, o in enumerate(lv.offsets):
+        y = y + cpl.coef[s] * ep[cpl.base + int(np.dot(o, strides))]
+    return y
 
 
 def build(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offdiag: jnp.ndarray,
@@ -181,13 +274,19 @@ def build(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offd
         inverse = jax.scipy.linalg.cho_solve((factor, True), jnp.eye(last.size, dtype=dense.dtype))
     else:
         inverse = jnp.linalg.inv(dense)
-    return Hierarchy(cell=cell, stencils=tuple(stencils), coarse_inverse=inverse,
+    anchor = pack_cells(ci) | jnp.where(unknown, 0, _UNKNOWN_NOT).astype(jnp.int32)  # flag above the coordinates
+    return Hierarchy(cell=cell, anchor=anchor, stencils=tuple(stencils), coarse_inverse=inverse,
                      built=jnp.asarray(built, jnp.int32))
 
 
 def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callable, diag: jnp.ndarray,
-                        unknown: jnp.ndarray) -> Callable:
-    """The V-cycle z = M^-1 r (symmetric: Jacobi sweeps before and after, exact coarsest solve)."""
+                        unknown: jnp.ndarray, coupled: Coupling | None = None) -> Callable:
+    """The V-cycle z = M^-1 r (symmetric: Jacobi sweeps before and after, exact coarsest solve).
+
+    With `coupled` (K U P of this K and `hier`) the cycle tracks K x: the first post-smoothing residual is
+    r - K x - (K U P) e, so a cycle of s sweeps makes 2s - 1 fine-level products instead of 2s; the same
+    operator to rounding where `coupled.exact` (`refreshed` rebuilds the hierarchy where it is not, and one built
+    at the positions of K is). No branch on it here: under vmap a branch would run both sides."""
     levels = layout.levels
     omega, sweeps = layout.omega, layout.sweeps
     n_cells = levels[0].size
@@ -249,4 +348,18 @@ def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callab
         x = smooth(matvec, fine_dinv, r, x)
         return jnp.where(unknown, x, r)  # identity rows stay the identity
 
-    return cycle
+    def coupled_cycle(r):
+        x, kx = jnp.zeros_like(r), jnp.zeros_like(r)
+        for _ in range(sweeps):
+            x = x + omega * fine_dinv * (r - kx)
+            kx = matvec(x)
+        e = grid_cycle(0, restrict_particles(r - kx).reshape(levels[0].shape))
+        x = x + jnp.where(unknown, prolong_particles(e), 0.0)
+        kx = kx + apply_coupling(layout, coupled, e)
+        for s in range(sweeps):
+            x = x + omega * fine_dinv * (r - kx)
+            if s < sweeps - 1:
+                kx = matvec(x)
+        return jnp.where(unknown, x, r)
+
+    return cycle if coupled is None else coupled_cycle

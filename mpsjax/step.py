@@ -70,6 +70,7 @@ class PressureProblem:
     unknown: jnp.ndarray
     carrier_j: jnp.ndarray
     preconditioner: multigrid.Hierarchy | None = None  # kept or rebuilt at this step (None: built in the solve)
+    coupling: multigrid.Coupling | None = None  # K P of this step to `preconditioner` (`multigrid.coupled`)
     near: object = None  # pair geometry at r* of the near sub-table (short-range operators), None: use `pairs`
     carrier_near: jnp.ndarray | None = None  # non-dummy mask of its slots
 
@@ -129,13 +130,18 @@ def make_pressure_solve(model: Model) -> Callable:
     pc, layout = model.cfg.pressure, model.multigrid
 
     def pressure_solve(system: ppe.PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, position: jnp.ndarray,
-                       hierarchy: multigrid.Hierarchy | None = None):
+                       hierarchy: multigrid.Hierarchy | None = None, coupling: multigrid.Coupling | None = None):
         precondition = None
         if layout is not None:  # the preconditioner carries no derivative
             k = jax.lax.stop_gradient(system)
-            hier = (multigrid.build(layout, jax.lax.stop_gradient(position), k.idx, k.offdiag, k.diag, k.unknown)
-                    if hierarchy is None else jax.lax.stop_gradient(hierarchy))
-            precondition = multigrid.make_preconditioner(layout, hier, k.matvec, k.diag, k.unknown)
+            if hierarchy is None:
+                hier = multigrid.build(layout, jax.lax.stop_gradient(position), k.idx, k.offdiag, k.diag, k.unknown)
+                if layout.coupled:
+                    coupling = multigrid.coupling(layout, hier, k.idx, k.offdiag, k.diag, k.unknown)
+            else:
+                hier = jax.lax.stop_gradient(hierarchy)
+            coupling = None if coupling is None else jax.lax.stop_gradient(coupling)
+            precondition = multigrid.make_preconditioner(layout, hier, k.matvec, k.diag, k.unknown, coupling)
         if model.multires:
             return ppe.solve_gmres(system, f, x0, pc.tolerance, model.cfg.multires.restart, pc.max_iterations,
                                    precondition)
@@ -213,21 +219,23 @@ def make_substages(model: Model) -> Stages:
             dummy_j = ps.valid & ~carrier_j
             g_dot_x = sum(gvec[a] * ps.xij[a] for a in range(model.dim))
             f = f + lap_coef * rho * jnp.sum(jnp.where(dummy_j, w_l * g_dot_x, 0.0), axis=1)
-        hier = state.preconditioner
+        hier, cpl = state.preconditioner, None
         if hier is not None:  # the multigrid hierarchy kept between steps, rebuilt every `refresh` steps
             k = jax.lax.stop_gradient(system)
-            hier = multigrid.refreshed(model.multigrid, hier, state.step, refresh,
-                                       jax.lax.stop_gradient(pred.r_star), k.idx, k.offdiag, k.diag, k.unknown)
+            hier, cpl = multigrid.refreshed(model.multigrid, hier, state.step, refresh,
+                                            jax.lax.stop_gradient(pred.r_star), k.idx, k.offdiag, k.diag,
+                                            k.unknown)
         carrier_near = None if pn is ps else pn.neighbour_values(carrier, fill=False)
         return PressureProblem(system=system, rhs=f, pairs=ps, u_star=u_star, r_star=pred.r_star,
-                               surface=surface, unknown=unknown, carrier_j=carrier_j, preconditioner=hier,
+                               surface=surface, unknown=unknown, carrier_j=carrier_j, preconditioner=hier, coupling=cpl,
                                near=None if pn is ps else pn, carrier_near=carrier_near)
 
     pressure_solve = make_pressure_solve(model)
 
     def solve(state: ParticleState, prob: PressureProblem):
         """The PPE from the previous pressure; negative pressure clamped to 0."""
-        p, info = pressure_solve(prob.system, prob.rhs, state.pressure, prob.r_star, prob.preconditioner)
+        p, info = pressure_solve(prob.system, prob.rhs, state.pressure, prob.r_star, prob.preconditioner,
+                                 prob.coupling)
         p = jnp.where(prob.unknown, p, 0.0)
         if pc.clamp_negative:
             p = jnp.maximum(p, 0.0)

@@ -125,3 +125,56 @@ def test_dam_break_with_multigrid_equals_jacobi_run():
     assert np.max(np.abs(pj)) > 1000  # the column base under about 0.2 m of water
     assert np.max(np.abs(pm - pj)) < 1e-5 * np.max(np.abs(pj))
     assert np.mean(mg.diagnostics["ppe_iterations"]) * 2 < np.mean(base.diagnostics["ppe_iterations"])
+
+
+@pytest.mark.parametrize("cell", [2.0, 4.0])
+def test_coupled_cycle_is_the_product_cycle(cell):
+    """K x + (K U P) e in place of K (x + U P e): the same operator to rounding, exact at the build."""
+    model, pos, k = _system(dict(TANK, particle_spacing=0.02), perturb=0.2)
+    lay = multigrid.make_layout(model.search.origin, model.search.box, model.l0, model.c_lap.re, cell=cell,
+                                coarsest=8)
+    hier = multigrid.build(lay, pos, k.idx, k.offdiag, k.diag, k.unknown)
+    cpl = multigrid.coupling(lay, hier, k.idx, k.offdiag, k.diag, k.unknown)
+    assert bool(cpl.exact)
+    n = k.diag.shape[0]
+    e = jax.random.normal(jax.random.PRNGKey(3), lay.levels[0].shape)
+    ue = jnp.where(k.unknown, jnp.concatenate([e.ravel(), jnp.zeros(1)])[hier.cell], 0.0)
+    kue = k.matvec(ue)
+    assert float(jnp.max(jnp.abs(multigrid.apply_coupling(lay, cpl, e) - kue))) < 1e-12 * float(jnp.max(jnp.abs(kue)))
+    plain = _dense(jax.jit(multigrid.make_preconditioner(lay, hier, k.matvec, k.diag, k.unknown)), n)
+    coupled = _dense(jax.jit(multigrid.make_preconditioner(lay, hier, k.matvec, k.diag, k.unknown, cpl)), n)
+    assert np.allclose(coupled, plain, rtol=0, atol=1e-12 * np.abs(plain).max())
+
+
+def test_coupling_to_an_aged_hierarchy_forces_a_rebuild():
+    """Particles moved far since the build: pairs reach past the stencil, so the coupling is not exact and
+    `refreshed` rebuilds the hierarchy although it is young; a young hierarchy that fits is kept."""
+    model, pos, k = _system(dict(TANK, particle_spacing=0.02), perturb=0.2)
+    lay = multigrid.make_layout(model.search.origin, model.search.box, model.l0, model.c_lap.re, coupled=True)
+    fluid = jnp.asarray(model.kind == 0)[:, None]
+    moved = pos + jnp.where(fluid, jax.random.uniform(jax.random.PRNGKey(7), pos.shape, minval=-3, maxval=3), 0.0) \
+        * model.l0
+    old = multigrid.build(lay, moved, k.idx, k.offdiag, k.diag, k.unknown, built=5)
+    assert not bool(multigrid.coupling(lay, old, k.idx, k.offdiag, k.diag, k.unknown).exact)
+    new, new_cpl = multigrid.refreshed(lay, old, jnp.asarray(6), 10, pos, k.idx, k.offdiag, k.diag, k.unknown)
+    assert int(new.built) == 6 and bool(new_cpl.exact)
+    kept, kept_cpl = multigrid.refreshed(lay, new, jnp.asarray(7), 10, pos, k.idx, k.offdiag, k.diag, k.unknown)
+    assert int(kept.built) == 6 and bool(kept_cpl.exact)
+    due, _ = multigrid.refreshed(lay, new, jnp.asarray(16), 10, pos, k.idx, k.offdiag, k.diag, k.unknown)
+    assert int(due.built) == 16
+
+
+def test_dam_break_with_coupled_cycle_equals_product_cycle():
+    from mpsjax.simulate import run
+
+    case = {"case": "mini", "particle_spacing": 0.01, "reference_height": 0.24,
+            "tank": {"length": 0.4, "height": 0.4}, "fluid": {"blocks": [[0, 0, 0.12, 0.24]]},
+            "time": {"dt": 5e-4, "end": 0.05, "output_every": 0.05},
+            "probes": {"pressure": [{"name": "P1", "position": [0.0, 0.005]}]}}
+    plain = run(load_config(case, ["multigrid.coupled=false"]))
+    coupled = run(load_config(case, ["multigrid.coupled=true"]))
+    assert coupled.model.multigrid.coupled and not plain.model.multigrid.coupled
+    pp, pc = plain.probes["P1"], coupled.probes["P1"]
+    assert np.max(np.abs(pp)) > 1000
+    assert np.max(np.abs(pc - pp)) < 1e-6 * np.max(np.abs(pp))
+    assert np.array_equal(coupled.diagnostics["ppe_iterations"], plain.diagnostics["ppe_iterations"])
