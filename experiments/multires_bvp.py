@@ -54,7 +54,6 @@ def solve(l0: float, multires: bool, preconditioner: str = "multigrid") -> dict:
     x = state.position
     t0 = time.perf_counter()
     table = allocate_neighbors(model, state)
-    pairs = model.search.pairs(x, table)
     rows = row_constants(model)
     live = np.ones(model.n_particles, bool) if state.active is None else np.asarray(state.active)
     kind = np.where(live, np.asarray(model.kind), DUMMY)  # spare slots of the multiresolution model: out
@@ -62,7 +61,9 @@ def solve(l0: float, multires: bool, preconditioner: str = "multigrid") -> dict:
     pos = np.asarray(x)
     top = (kind == FLUID) & (pos[:, 1] > HEIGHT - spacing)  # the top row: P = 0
     unknown = jnp.asarray((kind != DUMMY) & ~top)
-    system, _, _ = assemble_pressure(model, rows, pairs, table, unknown, jnp.asarray(0.0))
+    # jitted: op by op, the assembly runs many small programs (most of the time of a small case)
+    system = jax.jit(lambda y, t, u: assemble_pressure(model, rows, model.search.pairs(y, t), t, u,
+                                                       jnp.asarray(0.0))[0])(x, table, unknown)
     x0, y0, x1, y1 = SUCTION
     inside = (kind == FLUID) & (pos[:, 0] > x0) & (pos[:, 0] < x1) & (pos[:, 1] > y0) & (pos[:, 1] < y1)
     f = -jnp.asarray(np.where(inside, STRENGTH, 0.0))  # K = -lap: f = -S

@@ -334,7 +334,8 @@ class BorderMapping:
         mult, extra = self.capacity_multiplier, max(0, extra_capacity)
         act = np.ones(len(x), bool) if active is None else np.asarray(active)
         xn = np.asarray(x)
-        seen_by_coarse = np.asarray((jnp.arange(len(xn)) >= self.n_fine) | self.simplify(x, jnp.asarray(act)))
+        seen_by_coarse = np.asarray((jnp.arange(len(xn)) >= self.n_fine)
+                                    | jax.jit(lambda y, a: self.simplify(y, a))(x, jnp.asarray(act)))
         cell_f = int(np.ceil(_cell_counts(self.grid_fine, xn[act]) * mult)) + extra
         cell_c = int(np.ceil(_cell_counts(self.grid_coarse, xn[seen_by_coarse & act]) * mult)) + extra
         phys = np.asarray(position)
@@ -349,7 +350,11 @@ class BorderMapping:
         band = max(8, int(np.ceil(n_band * mult)) + extra)
         fict = 4 * band
         probe_caps = (cell_f, cell_c, cell_f * 9, cell_c * 9, band, fict, fict, self.n_fine)
-        probe, (_, n_rows) = self._map(x, probe_caps, jnp.asarray(act), previous)
+
+        def mapped(caps: tuple):  # jitted: op by op, the map runs hundreds of small programs (33 s at 1 545)
+            return jax.jit(lambda y, a, p: self._map(y, caps, a, p))(x, jnp.asarray(act), previous)
+
+        probe, (_, n_rows) = mapped(probe_caps)
         m = x.shape[0] + fict
         filled = np.asarray(probe.idx < m)
         nf = self.n_fine
@@ -361,7 +366,7 @@ class BorderMapping:
         rows_cap = max(int(n_rows), int(np.sum((d_site > 0) & (d_site < self.band_coarse))) * 4)
         caps = (cell_f, cell_c, int(dens_f * mult) + extra, int(dens_c * mult) + extra, band, fict,
                 max(1, int(fict_row * mult) + extra), min(max(1, nf), max(8, int(rows_cap * mult) + extra)))
-        table, _ = self._map(x, caps, jnp.asarray(act), previous)
+        table, _ = mapped(caps)
         return table
 
     def update(self, position: jnp.ndarray, table: MappedTable, active: jnp.ndarray | None = None) -> MappedTable:

@@ -210,7 +210,8 @@ def test_border_matrix_splits_fictitious_entries_between_parents_and_gmres_solve
     n = len(model.kind)
     unknown = jnp.asarray(model.kind != 2) & (x[:, 1] < 1.9) & state.active
     rows = row_constants(model)
-    system, carrier_j, _ = assemble_pressure(model, rows, pairs, table, unknown, jnp.asarray(1.0))
+    system, carrier_j, _ = jax.jit(lambda p, t, u: assemble_pressure(model, rows, p, t, u, jnp.asarray(1.0)))(
+        pairs, table, unknown)  # jitted: op by op the assembly takes ten seconds
     assert int(np.sum(np.asarray(system.rows) < n)) > 10  # fine rows with fictitious neighbours
     assert system.cols.shape[0] < n / 4  # the second parents sit in a small block, not in every row
     # the product, entry by entry in numpy from the pair weights: a fictitious entry goes half to each parent
