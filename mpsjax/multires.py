@@ -334,8 +334,7 @@ class BorderMapping:
         mult, extra = self.capacity_multiplier, max(0, extra_capacity)
         act = np.ones(len(x), bool) if active is None else np.asarray(active)
         xn = np.asarray(x)
-        seen_by_coarse = np.asarray((jnp.arange(len(xn)) >= self.n_fine)
-                                    | jax.jit(lambda y, a: self.simplify(y, a))(x, jnp.asarray(act)))
+        seen_by_coarse = np.asarray((jnp.arange(len(xn)) >= self.n_fine) | jax.jit(self.simplify)(x, jnp.asarray(act)))
         cell_f = int(np.ceil(_cell_counts(self.grid_fine, xn[act]) * mult)) + extra
         cell_c = int(np.ceil(_cell_counts(self.grid_coarse, xn[seen_by_coarse & act]) * mult)) + extra
         phys = np.asarray(position)
@@ -351,7 +350,7 @@ class BorderMapping:
         fict = 4 * band
         probe_caps = (cell_f, cell_c, cell_f * 9, cell_c * 9, band, fict, fict, self.n_fine)
 
-        def mapped(caps: tuple):  # jitted: op by op, the map runs hundreds of small programs (33 s at 1 545)
+        def mapped(caps: tuple):  # jitted: op by op, the map runs hundreds of small programs (35 s at 1 545 slots)
             return jax.jit(lambda y, a, p: self._map(y, caps, a, p))(x, jnp.asarray(act), previous)
 
         probe, (_, n_rows) = mapped(probe_caps)
