@@ -148,8 +148,7 @@ def refreshed(layout: MultigridLayout, hier: Hierarchy, step: jnp.ndarray, every
     A coupled hierarchy is also rebuilt when a pair of K reaches past the stencil of the cells its particles
     had at the build; built at this step's positions, every pair of K fits (re_lap <= radius x cell)."""
     def rebuild(_):
-        new = build(layout, position, idx, offdiag, diag, unknown, built=step)
-        return new, (coupling(layout, new, idx, offdiag, diag, unknown) if layout.coupled else None)
+        return fresh(layout, position, idx, offdiag, diag, unknown, built=step)
 
     old = coupling(layout, hier, idx, offdiag, diag, unknown) if layout.coupled else None
     due = step - hier.built >= every
@@ -277,6 +276,13 @@ def build(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offd
     anchor = pack_cells(ci) | jnp.where(unknown, 0, _UNKNOWN_NOT).astype(jnp.int32)  # flag above the coordinates
     return Hierarchy(cell=cell, anchor=anchor, stencils=tuple(stencils), coarse_inverse=inverse,
                      built=jnp.asarray(built, jnp.int32))
+
+
+def fresh(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offdiag: jnp.ndarray, diag: jnp.ndarray,
+          unknown: jnp.ndarray, built: jnp.ndarray | int = 0) -> tuple[Hierarchy, Coupling | None]:
+    """A hierarchy built from K at `position` and, with `layout.coupled`, K's `Coupling` to it (else None)."""
+    hier = build(layout, position, idx, offdiag, diag, unknown, built=built)
+    return hier, (coupling(layout, hier, idx, offdiag, diag, unknown) if layout.coupled else None)
 
 
 def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callable, diag: jnp.ndarray,

@@ -135,9 +135,8 @@ def make_pressure_solve(model: Model) -> Callable:
         if layout is not None:  # the preconditioner carries no derivative
             k = jax.lax.stop_gradient(system)
             if hierarchy is None:
-                hier = multigrid.build(layout, jax.lax.stop_gradient(position), k.idx, k.offdiag, k.diag, k.unknown)
-                if layout.coupled:
-                    coupling = multigrid.coupling(layout, hier, k.idx, k.offdiag, k.diag, k.unknown)
+                hier, coupling = multigrid.fresh(layout, jax.lax.stop_gradient(position), k.idx, k.offdiag, k.diag,
+                                                 k.unknown)
             else:
                 hier = jax.lax.stop_gradient(hierarchy)
             coupling = None if coupling is None else jax.lax.stop_gradient(coupling)
