@@ -1,12 +1,15 @@
 """Where a multiresolution step's time goes, against the all-fine step of the same tank (issue 5, stage 4).
 
     python benchmarks/multires_stages.py --l0 0.1 --out benchmarks/results/multires_stages_l0_0.1
+    python benchmarks/multires_stages.py --case dam_break --warm-time 0.5 --out benchmarks/results/stages_dam
 
-The 120 m x 10 m still-water tank of `experiments/multires_perf.py` (fine where x < 30 m, 75 % coarse), after
-`--warm` steps: the whole step and, each jitted alone on that state (median of `--repeat` calls, compile
-excluded), the predictor, the resolution changes (`multires.convert`), the border map update when it is kept
-and when it is rebuilt, one pair geometry, the prepare stage, the PPE solve and the corrector; the same for the
-all-fine model (CG). Prints and writes DIR/multires_stages.json.
+`--case tank` (default): the 120 m x 10 m still-water tank of `experiments/multires_perf.py` (fine where
+x < 30 m, 75 % coarse), after `--warm` steps from rest. `--case dam_break`: the 5 mm Lobovsky dam break,
+`configs/dam_break_lobovsky.yaml` against `configs/dam_break_lobovsky_multires.yaml`, each run to
+`--warm-time` s first. Then the whole step and, each jitted alone on that state (median of `--repeat` calls,
+compile excluded), the predictor, the resolution changes (`multires.convert`), the border map update when it
+is kept and when it is rebuilt, one pair geometry, the prepare stage, the PPE solve and the corrector; the same
+for the all-fine model (CG). Prints and writes DIR/multires_stages.json.
 """
 
 from __future__ import annotations
@@ -26,8 +29,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 from multires_perf import _config, _snap  # noqa: E402
 from run import _timeit  # noqa: E402 -- benchmarks/run.py: median wall time of a compiled call
 
-from mpsjax.model import build_model  # noqa: E402
-from mpsjax.simulate import allocate_neighbors  # noqa: E402
+from mpsjax.config import load_config  # noqa: E402
+from mpsjax.model import build_model, make_params  # noqa: E402
+from mpsjax.simulate import allocate_neighbors, run  # noqa: E402
 from mpsjax.step import _convert, make_step, make_substages  # noqa: E402
 
 
@@ -37,12 +41,25 @@ def _timed(fn, *args, repeat: int):
     return 1e3 * _timeit(fn, *args, repeat=repeat), out
 
 
-def stages(l0: float, fine_fraction: float | None, warm: int, repeat: int) -> dict:
+def tank_state(l0: float, fine_fraction: float | None, warm: int):
+    """The still-water tank after `warm` steps from rest: model, state, table, params."""
     model, state, params = build_model(_config(l0, fine_fraction, 1e-3))
     nbrs = allocate_neighbors(model, state)
     step = jax.jit(make_step(model))
     for _ in range(warm):
-        state, nbrs, d = step(state, nbrs, params)
+        state, nbrs, _ = step(state, nbrs, params)
+    return model, state, nbrs, params
+
+
+def case_state(config: str, warm_time: float):
+    """A case file run to `warm_time` s (`simulate.run`): model, state, a fresh table, params."""
+    cfg = load_config(config, [f"time.end={warm_time}"])
+    warm = run(cfg)
+    return warm.model, warm.state, allocate_neighbors(warm.model, warm.state), make_params(cfg, warm.model.dtype)
+
+
+def stages(model, state, nbrs, params, repeat: int) -> dict:
+    step = jax.jit(make_step(model))
     st = make_substages(model)
     ms = {"n_particles": model.n_particles}
     ms["step"], _ = _timed(step, state, nbrs, params, repeat=repeat)
@@ -65,16 +82,26 @@ def stages(l0: float, fine_fraction: float | None, warm: int, repeat: int) -> di
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--l0", type=float, default=0.1, help="fine spacing, m")
-    ap.add_argument("--warm", type=int, default=3, help="steps from rest before the timing")
+    ap.add_argument("--case", choices=("tank", "dam_break"), default="tank")
+    ap.add_argument("--l0", type=float, default=0.1, help="fine spacing of the tank case, m")
+    ap.add_argument("--warm", type=int, default=3, help="tank case: steps from rest before the timing")
+    ap.add_argument("--warm-time", type=float, default=0.5, help="dam break: simulated seconds before the timing")
     ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    l0 = _snap(args.l0)
     result = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(), "date": date.today().isoformat(),
-              "backend": jax.default_backend(), "l0_fine": l0, "unit": "ms"}
-    for name, frac in (("all_fine", None), ("coarse_75pct", 0.25)):
-        result[name] = stages(l0, frac, args.warm, args.repeat)
+              "backend": jax.default_backend(), "case": args.case, "unit": "ms"}
+    if args.case == "tank":
+        l0 = result["l0_fine"] = _snap(args.l0)
+        setups = {"all_fine": lambda: tank_state(l0, None, args.warm),
+                  "coarse_75pct": lambda: tank_state(l0, 0.25, args.warm)}
+    else:
+        root = Path(__file__).resolve().parents[1] / "configs"
+        result["warm_time"] = args.warm_time
+        setups = {name: (lambda f=f: case_state(str(root / f), args.warm_time)) for name, f in
+                  (("all_fine", "dam_break_lobovsky.yaml"), ("multires", "dam_break_lobovsky_multires.yaml"))}
+    for name, setup in setups.items():
+        result[name] = stages(*setup(), args.repeat)
         print(name, json.dumps(result[name]), flush=True)
     if args.out:
         out = Path(args.out)

@@ -1,9 +1,12 @@
 """How often the neighbour table is rebuilt over a run (the share of steps, per 100-step block).
 
-    python benchmarks/rebuild_rate.py [--l0 0.005] [--end 1.0] [--set KEY=VALUE ...]
+    python benchmarks/rebuild_rate.py [--config FILE] [--l0 0.005] [--end 1.0] [--set KEY=VALUE ...]
+    python benchmarks/rebuild_rate.py --config configs/dam_break_lobovsky_multires.yaml
 
-Runs the case with the jitted step in scan blocks of 100 steps and counts the steps whose table was rebuilt
-(reference positions changed); prints one line per block and the share over the run.
+Runs the case (the default dam break unless `--config`) with the jitted step in scan blocks of 100 steps and
+counts the steps whose table (multiresolution: border map) was rebuilt, reference positions changed, and, in a
+multiresolution model, the steps with a resolution change; prints one line per block and the shares over the
+run.
 """
 
 from __future__ import annotations
@@ -13,7 +16,8 @@ import argparse
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--l0", type=float, default=0.005)
+    ap.add_argument("--config", default=None, help="case file (default: the built-in dam break)")
+    ap.add_argument("--l0", type=float, default=None, help="particle spacing, m (default: the case's)")
     ap.add_argument("--end", type=float, default=1.0)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args()
@@ -22,29 +26,38 @@ def main() -> None:
 
     from mpsjax.config import load_config
     from mpsjax.model import build_model
+    from mpsjax.simulate import allocate_neighbors
     from mpsjax.step import make_step
 
-    cfg = load_config(None, [f"particle_spacing={args.l0}", f"time.end={args.end}", *args.set])
+    spacing = [] if args.l0 is None else [f"particle_spacing={args.l0}"]
+    cfg = load_config(args.config, [*spacing, f"time.end={args.end}", *args.set])
     model, state, params = build_model(cfg)
-    nbrs = model.search.allocate(state.position)
+    nbrs = allocate_neighbors(model, state)
     step = make_step(model)
 
     def body(carry, _):
         s, nb = carry
         s, nb_new, d = step(s, nb, params)
-        return (s, nb_new), (jnp.any(nb_new.reference_position != nb.reference_position), d.overflow)
+        return (s, nb_new), (jnp.any(nb_new.reference_position != nb.reference_position), d.overflow, d.converted)
 
-    block = jax.jit(lambda s, nb: jax.lax.scan(body, (s, nb), None, length=100))
-    total = 0
+    block = jax.jit(lambda s, nb: jax.lax.scan(body, (s, nb), None, length=100))  # retraced per table shape
+    total = total_conv = 0
     n_blocks = max(1, round(args.end / cfg.time.dt / 100))
     for _ in range(n_blocks):
-        (state, nbrs), (rebuilt, overflow) = block(state, nbrs)
-        if bool(overflow.any()):
-            raise RuntimeError("neighbour overflow; raise neighbors.capacity_multiplier")
-        k = int(rebuilt.sum())
+        (new_state, new_nbrs), (rebuilt, overflow, converted) = block(state, nbrs)
+        extra = 0
+        while bool(overflow.any()):  # re-run the block with a larger table, as `simulate.run` does
+            extra += max(4, nbrs.idx.shape[1] // 4)
+            nbrs = allocate_neighbors(model, state, extra, previous=nbrs)
+            (new_state, new_nbrs), (rebuilt, overflow, converted) = block(state, nbrs)
+        state, nbrs = new_state, new_nbrs
+        k, kc = int(rebuilt.sum()), int((converted > 0).sum())
         total += k
-        print(f"t = {float(state.time):.3f} s: {k} of 100 steps rebuilt", flush=True)
-    print(f"share of steps rebuilt: {total / (100 * n_blocks):.3f} over {100 * n_blocks} steps")
+        total_conv += kc
+        conv = f", {kc} with a resolution change" if model.multires else ""
+        print(f"t = {float(state.time):.3f} s: {k} of 100 steps rebuilt{conv}", flush=True)
+    conv = f", with a resolution change: {total_conv / (100 * n_blocks):.3f}" if model.multires else ""
+    print(f"share of steps rebuilt: {total / (100 * n_blocks):.3f}{conv} over {100 * n_blocks} steps")
 
 
 if __name__ == "__main__":
