@@ -109,6 +109,7 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
     dim = position.shape[1]
     k = cfg.kernel
     c_pnd, c_grad, c_lap = (lattice_constants(re, l0, dim) for re in (k.re_pnd, k.re_grad, k.re_lap))
+    near_cutoff = max(c_pnd.re, c_grad.re, cfg.collision.distance * l0) if cfg.neighbors.near_table else None
     fs = cfg.free_surface
     if fs.criterion == "pnd":
         def is_surface(n, count):
@@ -130,14 +131,13 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
         n_fine += spare_f
         search = BorderMapping.create(lower, upper, lo, hi, l0, n_fine, len(kind), re_max=k.re_lap,
                                       skin=cfg.neighbors.skin, capacity_multiplier=cfg.neighbors.capacity_multiplier,
-                                      keep=mr.keep_map)
+                                      keep=mr.keep_map, re_near=None if near_cutoff is None else near_cutoff / l0)
         scale = search.scale
     else:
         search = NeighborSearch.create(lower, upper, cutoff=c_lap.re, skin=cfg.neighbors.skin * l0,
                                        capacity_multiplier=cfg.neighbors.capacity_multiplier,
                                        backend=cfg.neighbors.backend,
-                                       near_cutoff=(max(c_pnd.re, c_grad.re, cfg.collision.distance * l0)
-                                                    if cfg.neighbors.near_table else None))
+                                       near_cutoff=near_cutoff)
     mg = None
     if cfg.pressure.preconditioner == "multigrid":  # multiresolution: coarse rows reach twice as far
         m = cfg.multigrid

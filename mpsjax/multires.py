@@ -39,6 +39,7 @@ from mpsjax.neighbors import (
     CellGrid,
     Pairs,
     _cell_counts,
+    _squared_distances,
     build_pairs,
     compact_rows,
     component_sum,
@@ -74,7 +75,8 @@ class MappedTable:
     border_rows: jnp.ndarray  # (R,) the fine rows that list fictitious neighbours, padded with N
     pnd_offset: jnp.ndarray  # (N,) part of each row's PND jumps at past rebuilds not yet let into the source
     caps: tuple  # static: (cell_fine, cell_coarse, width_fine, width_coarse, band, fictitious, fict_per_row,
-    #                       fict_rows: fine rows with a fictitious neighbour)
+    #                       fict_rows: fine rows with a fictitious neighbour, near: width of `near`, 0 for none)
+    near: jnp.ndarray | None = None  # (N, Kn) the entries of idx within the near radius + skin of the row, or None
 
     def set(self, **changes) -> MappedTable:
         return dataclasses.replace(self, **changes)
@@ -86,7 +88,8 @@ class MappedTable:
 
 jax.tree_util.register_dataclass(MappedTable, data_fields=["idx", "parents", "fictitious", "simplified",
                                                            "did_buffer_overflow", "reference_position",
-                                                           "reference_active", "border_rows", "pnd_offset"],
+                                                           "reference_active", "border_rows", "pnd_offset",
+                                                           "near"],
                              meta_fields=["caps"])
 
 
@@ -127,12 +130,14 @@ class BorderMapping:
     cutoff: float  # largest operator radius (coarse), for callers that read it
     skin: float  # extra radius of the fine rows, m (coarse rows: twice); the map is kept while moves < skin/2
     keep: bool = True  # keep the map between rebuilds (False: rebuild at every step)
+    radius_near: float | None = None  # fine rows' near-table radius (+ skin), m (coarse rows: twice); None: none
 
     @classmethod
     def create(cls, lower: np.ndarray, upper: np.ndarray, lo: np.ndarray, hi: np.ndarray, l_fine: float,
                n_fine: int, n_particles: int, re_max: float, skin: float,
-               capacity_multiplier: float, keep: bool = True) -> BorderMapping:
-        """`re_max` and `skin` in fine spacings; the coarse rows use twice both."""
+               capacity_multiplier: float, keep: bool = True, re_near: float | None = None) -> BorderMapping:
+        """`re_max`, `skin` and `re_near` (radius of the near table, None for none) in fine spacings; the coarse
+        rows use twice each."""
         rf = (re_max + skin) * l_fine
         rc = 2 * rf
         margin = rc
@@ -143,7 +148,8 @@ class BorderMapping:
                    l_fine=l_fine, n_fine=n_fine, n_particles=n_particles, radius_fine=rf, radius_coarse=rc,
                    band_fine=rc + lc, band_coarse=rf + lc, grid_fine=CellGrid.over(box, rf),
                    grid_coarse=CellGrid.over(box, rc), capacity_multiplier=capacity_multiplier,
-                   cutoff=re_max * 2 * l_fine, skin=skin * l_fine, keep=keep)
+                   cutoff=re_max * 2 * l_fine, skin=skin * l_fine, keep=keep,
+                   radius_near=None if re_near is None or re_near >= re_max else (re_near + skin) * l_fine)
 
     @property
     def level(self) -> np.ndarray:
@@ -290,7 +296,7 @@ class BorderMapping:
 
     def _map(self, x: jnp.ndarray, caps: tuple, active: jnp.ndarray | None = None,
              previous: MappedTable | None = None):
-        cell_f, cell_c, width_f, width_c, band_cap, fict_cap, fict_row, fict_rows = caps
+        cell_f, cell_c, width_f, width_c, band_cap, fict_cap, fict_row, fict_rows, width_near = caps
         n, nf = x.shape[0], self.n_fine
         act = jnp.ones(n, bool) if active is None else active
         simplified = self.simplify(x, act, None if previous is None else previous.simplified)
@@ -317,9 +323,15 @@ class BorderMapping:
         (border_rows,) = jnp.nonzero(n_fict > 0, size=fict_rows, fill_value=n)
         offset = jnp.zeros(n, x.dtype) if previous is None else previous.pnd_offset
         over = over_c | over_r | over_f | (per_row > fict_row) | (rows > fict_rows)
+        near = None
+        if width_near:  # the pairs within the near radius + skin of each row, packed in table order
+            radius = jnp.where(jnp.arange(n) < nf, self.radius_near, 2 * self.radius_near)[:, None]
+            keep = (idx < m) & (_squared_distances(x, points, idx) < radius * radius)
+            (near,), most = compact_rows(keep, width_near, idx, fill=(m,))
+            over = over | (most > width_near)
         return MappedTable(idx=idx, parents=parents, fictitious=used, simplified=simplified,
                            did_buffer_overflow=over, reference_position=x, reference_active=act,
-                           border_rows=border_rows, caps=caps, pnd_offset=offset), (per_row, rows)
+                           border_rows=border_rows, caps=caps, pnd_offset=offset, near=near), (per_row, rows)
 
     # ---- NeighborSearch interface -------------------------------------------------------------------------
 
@@ -348,7 +360,8 @@ class BorderMapping:
                      int(np.sum((d_site > 0) & (d_site < self.band_coarse))))
         band = max(8, int(np.ceil(n_band * mult)) + extra)
         fict = 4 * band
-        probe_caps = (cell_f, cell_c, cell_f * 9, cell_c * 9, band, fict, fict, self.n_fine)
+        probe_caps = (cell_f, cell_c, cell_f * 9, cell_c * 9, band, fict, fict, self.n_fine,
+                      0 if self.radius_near is None else max(cell_f, cell_c) * 9)
 
         def mapped(caps: tuple):  # jitted: op by op, the map runs hundreds of small programs (35 s at 1 545 slots)
             return jax.jit(lambda y, a, p: self._map(y, caps, a, p))(x, jnp.asarray(act), previous)
@@ -363,8 +376,12 @@ class BorderMapping:
         # rows with a fictitious neighbour: as many as the band has coarse sites within a fine radius (x 4 fine
         # rows per coarse site), so that fluid filling the band later still fits
         rows_cap = max(int(n_rows), int(np.sum((d_site > 0) & (d_site < self.band_coarse))) * 4)
+        width = max(int(dens_f * mult) + extra, int(dens_c * mult) + extra)
+        near_w = 0 if probe.near is None else min(width, int(np.asarray(probe.near < m).sum(axis=1).max() * mult)
+                                                  + extra)
         caps = (cell_f, cell_c, int(dens_f * mult) + extra, int(dens_c * mult) + extra, band, fict,
-                max(1, int(fict_row * mult) + extra), min(max(1, nf), max(8, int(rows_cap * mult) + extra)))
+                max(1, int(fict_row * mult) + extra), min(max(1, nf), max(8, int(rows_cap * mult) + extra)),
+                near_w)
         table, _ = mapped(caps)
         return table
 
@@ -394,36 +411,55 @@ class BorderMapping:
     def update_batch(self, position, table, active):
         raise NotImplementedError("multires: batched sweeps over a multiresolution model are not supported yet")
 
-    def pairs(self, position: jnp.ndarray, table: MappedTable) -> Pairs:
-        """Pair geometry over real and fictitious neighbours (fictitious at the midpoint of their parents)."""
+    def _site_fade(self, position: jnp.ndarray, table: MappedTable) -> jnp.ndarray:
+        """(F,) kernel factor of every fictitious site: it fades out as real fine particles take its place.
+
+        Over the few rows that list fictitious particles: the nearest real fine particle of every site, and each
+        real fine particle takes the place of at most one site in all, shared among the sites it overlaps
+        (1 - fade of each), so a stray between two sites removes one of them, not both."""
+        n, nf, f = position.shape[0], self.n_fine, table.parents.shape[0]
+        m = n + f
         fpos = 0.5 * (position[table.parents[:, 0]] + position[table.parents[:, 1]])
-        points = jnp.concatenate([position, fpos])
-        m = points.shape[0]
-        valid = table.idx < m
-        xij = jnp.stack([gather(points[:, a], table.idx) for a in range(position.shape[1])])
-        xij = xij - position.T[:, :, None]
-        r = jnp.where(valid, jnp.sqrt(component_sum(xij * xij)), jnp.inf)
-        n, nf = position.shape[0], self.n_fine
-        f_slot = (table.idx >= n) & valid
-        f_slot = f_slot.at[nf:].set(False)  # only fine rows list fictitious particles
-        seg = jnp.where(f_slot, table.idx - n, m - n)
-        # over the few rows that list fictitious particles: the nearest real fine particle of every fictitious one
         rows = table.border_rows
         r_rows = jnp.minimum(rows, n - 1)
-        f_rows = f_slot[r_rows] & (rows < n)[:, None]
-        r_f = jnp.where(f_rows, r[r_rows], jnp.inf)
-        seg_f = jnp.where(f_rows, seg[r_rows], m - n).ravel()
-        nearest = jax.ops.segment_min(r_f.ravel(), seg_f, num_segments=m - n + 1)[: m - n]
-        # each real fine particle takes the place of at most one fictitious particle, shared among the sites it
-        # overlaps (1 - fade of each), so a stray between two sites removes one of them, not both
+        idx = table.idx[r_rows]
+        f_rows = (idx >= n) & (idx < m) & (rows < n)[:, None] & (rows < nf)[:, None]
+        r_f = jnp.where(f_rows, jnp.sqrt(_squared_distances(position[r_rows], jnp.concatenate([position, fpos]),
+                                                            idx)), jnp.inf)
+        seg_f = jnp.where(f_rows, idx - n, f).ravel()
+        nearest = jax.ops.segment_min(r_f.ravel(), seg_f, num_segments=f + 1)[:f]
         overlap = jnp.where(f_rows, 1.0 - fictitious_fade(r_f / self.l_fine), 0.0)
         total = jnp.sum(overlap, axis=1, keepdims=True)
         share = overlap * jnp.minimum(1.0, total) / jnp.where(total > 0, total, 1.0)
-        taken = jax.ops.segment_sum(share.ravel(), seg_f, num_segments=m - n + 1)[: m - n]
+        taken = jax.ops.segment_sum(share.ravel(), seg_f, num_segments=f + 1)[:f]
         core = fictitious_fade(nearest / self.l_fine, CORE)
-        fade = jnp.minimum(jnp.clip(1.0 - taken, 0.0, 1.0), core)
+        return jnp.minimum(jnp.clip(1.0 - taken, 0.0, 1.0), core)
+
+    def _geometry(self, position: jnp.ndarray, table: MappedTable, idx: jnp.ndarray, fade: jnp.ndarray) -> Pairs:
+        """Pair geometry of the rows `idx` (point indices over real, then fictitious particles) with the sites'
+        fade as the factor of fictitious slots; only fine rows list fictitious particles."""
+        n, nf = position.shape[0], self.n_fine
+        fpos = 0.5 * (position[table.parents[:, 0]] + position[table.parents[:, 1]])
+        points = jnp.concatenate([position, fpos])
+        m = points.shape[0]
+        valid = idx < m
+        xij = jnp.stack([gather(points[:, a], idx) for a in range(position.shape[1])])
+        xij = xij - position.T[:, :, None]
+        r = jnp.where(valid, jnp.sqrt(component_sum(xij * xij)), jnp.inf)
+        f_slot = ((idx >= n) & valid).at[nf:].set(False)
+        seg = jnp.where(f_slot, idx - n, m - n)
         factor = jnp.where(f_slot, jnp.concatenate([fade, jnp.ones(1, r.dtype)])[seg], 1.0)
-        return Pairs(idx=table.idx, valid=valid, xij=xij, r=r, parents=table.parents, factor=factor)
+        return Pairs(idx=idx, valid=valid, xij=xij, r=r, parents=table.parents, factor=factor)
+
+    def pairs(self, position: jnp.ndarray, table: MappedTable) -> Pairs:
+        """Pair geometry over real and fictitious neighbours (fictitious at the midpoint of their parents)."""
+        return self._geometry(position, table, table.idx, self._site_fade(position, table))
+
+    def near_pairs(self, position: jnp.ndarray, table: MappedTable) -> Pairs | None:
+        """Pair geometry of the near sub-table (the pairs within the near radius of each row), None without one."""
+        if table.near is None:
+            return None
+        return self._geometry(position, table, table.near, self._site_fade(position, table))
 
 
 def fictitious_fade(d: jnp.ndarray, window: tuple[float, float] | None = None) -> jnp.ndarray:
