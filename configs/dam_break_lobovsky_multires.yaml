@@ -34,6 +34,7 @@ multires:
   spare: 0.5                   # spare fluid slots per resolution: the fine side starts dry and holds ~3 000 fine particles at 1 s
   max_conversions: 64          # resolution changes of each kind per step at most
   restart: 10                  # GMRES restart length
+  gmres: fgmres                # fgmres: right-preconditioned, stops at the step that meets the tolerance | jax: jax.scipy.sparse.linalg.gmres cycles
   keep_map: true               # keep the border map while particles moved < skin/2 (false: rebuild every step)
   blend: 1.0                   # a map rebuild's PND jump enters the source over blend x 2 l0/c_s (0: at once)
 probes:

@@ -23,6 +23,7 @@ multires:
   enabled: true
   fine_region: [-.inf, -.inf, 0.3, .inf]   # fine where x < 0.3 m (a half-plane), coarse elsewhere
   restart: 30                  # GMRES restart length
+  gmres: fgmres                # fgmres: right-preconditioned, stops at the step that meets the tolerance | jax: jax.scipy.sparse.linalg.gmres cycles
   keep_map: true               # keep the border map while particles moved < skin/2 (false: rebuild every step)
   blend: 1.0                   # a map rebuild's PND jump enters the source over blend x 2 l0/c_s (0: at once)
 probes:

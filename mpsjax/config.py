@@ -139,8 +139,10 @@ class MultiresConfig:
                                                     "border, as a fraction of all fluid expressed in it")
     max_conversions: int = _spec(64, lo=1, hi=100000, doc="resolution changes of each kind per step at most "
                                                            "(the rest wait a step)")
-    restart: int = _spec(10, lo=2, hi=500, doc="GMRES restart length; iterations are counted in whole restart cycles "
-                                              "(the multiresolution PPE is asymmetric)")
+    restart: int = _spec(10, lo=2, hi=500, doc="GMRES restart length (the multiresolution PPE is asymmetric)")
+    gmres: str = _spec("fgmres", choices=("fgmres", "jax"),
+                       doc="fgmres: right-preconditioned, stops at the Arnoldi step that meets the tolerance; "
+                           "jax: jax.scipy.sparse.linalg.gmres cycles, counted in whole restart cycles")
     keep_map: bool = _spec(True, doc="keep the border map while particles moved less than half the skin, as a "
                                      "neighbour table (false: rebuild it at every step, as before 2026-12-14)")
     blend: float = _spec(1.0, lo=0.0, hi=100.0, doc="time over which the jump a map rebuild makes in a particle's "

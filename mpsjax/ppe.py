@@ -5,7 +5,9 @@ The PPE  <lap P>_i - rho alpha/dt^2 P_i = S_i  is solved in its negated, symmetr
 Free-surface rows are Dirichlet (P = 0) and dummy rows are identity, so one fixed-size vector holds everything.
 The preconditioner is Jacobi or the multigrid V-cycle of `mpsjax.multigrid`. The Krylov loop is our own (it
 reports iterations, which `jax.scipy.sparse.linalg.cg` does not) and is wrapped in `jax.lax.custom_linear_solve`,
-so derivatives through the solve are implicit (another solve), not unrolled.
+so derivatives through the solve are implicit (another solve), not unrolled. The asymmetric K of a
+multiresolution model is solved by GMRES: cycles of `jax.scipy.sparse.linalg.gmres` (`solve_gmres`) or our
+right-preconditioned GMRES (`solve_fgmres`), which stops at the Arnoldi step that meets the tolerance.
 """
 
 from __future__ import annotations
@@ -122,6 +124,93 @@ def solve(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: float, ma
         return _pcg(mv, b, jnp.zeros_like(b), precondition, tol, maxiter)
 
     p, iters = jax.lax.custom_linear_solve(system.matvec, f, _solve, _tsolve, symmetric=True, has_aux=True)
+    return p, _info(system, f, p, iters, tol)
+
+
+def _fgmres_cycle(matvec, precondition, x, r, beta, thresh, restart: int, limit):
+    """One cycle of right-preconditioned (flexible) GMRES from x with residual r, |r| = beta > 0, at most
+    min(restart, limit) Arnoldi steps.
+
+    Arnoldi on K M by classical Gram-Schmidt done twice, the Hessenberg matrix reduced by Givens rotations as it
+    grows, so |g_{k+1}| is the residual of the k-th iterate; with right preconditioning that is the true
+    ||b - K x||, and the cycle stops as soon as it meets `thresh`. Z = M V is kept (one V-cycle per step, none
+    at the end). Returns the new x and the number of Arnoldi steps taken.
+    """
+    m, dtype = restart, r.dtype
+    basis = jnp.zeros((m + 1,) + r.shape, dtype).at[0].set(r / beta)
+    search = jnp.zeros((m,) + r.shape, dtype)
+    tri = jnp.zeros((m, m), dtype)  # R of the rotated Hessenberg matrix, column by column
+    rot = jnp.zeros((m, 2), dtype)  # (cos, sin) of each Givens rotation
+    g = jnp.zeros(m + 1, dtype).at[0].set(beta)
+
+    def cond(c):
+        k, err = c[0], c[1]
+        return (k < m) & (k < limit) & (err > thresh)
+
+    def body(c):
+        k, _, basis, search, tri, rot, g = c
+        z = precondition(basis[k])
+        w = matvec(z)
+        h = basis @ w  # rows past k are zero
+        w = w - h @ basis
+        h2 = basis @ w
+        w = w - h2 @ basis
+        h = h + h2
+        hn = jnp.sqrt(jnp.vdot(w, w))
+        basis = basis.at[k + 1].set(w / jnp.where(hn > 0, hn, 1.0))
+        h = h.at[k + 1].set(hn)
+
+        def rotate(i, h):
+            a, b = h[i], h[i + 1]
+            return h.at[i].set(rot[i, 0] * a + rot[i, 1] * b).at[i + 1].set(-rot[i, 1] * a + rot[i, 0] * b)
+
+        h = jax.lax.fori_loop(0, k, rotate, h)
+        d = jnp.hypot(h[k], h[k + 1])
+        cs, sn = jnp.where(d > 0, h[k] / jnp.where(d > 0, d, 1.0), 1.0), jnp.where(d > 0, h[k + 1] / d, 0.0)
+        rot = rot.at[k].set(jnp.stack([cs, sn]))
+        tri = tri.at[:, k].set(h[:m].at[k].set(d).at[k + 1].set(0.0))  # k + 1 = m: dropped
+        g = g.at[k + 1].set(-sn * g[k]).at[k].set(cs * g[k])
+        return k + 1, jnp.abs(g[k + 1]), basis, search.at[k].set(z), tri, rot, g
+
+    k, _, _, search, tri, _, g = jax.lax.while_loop(cond, body, (jnp.asarray(0), beta, basis, search, tri, rot, g))
+    used = jnp.arange(m) < k
+    tri = jnp.where(used[:, None] & used[None, :], tri, jnp.eye(m, dtype=dtype))  # unused steps: identity
+    y = jax.scipy.linalg.solve_triangular(tri, jnp.where(used, g[:m], 0.0), lower=False)
+    return x + y @ search, k
+
+
+def solve_fgmres(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: float, restart: int,
+                 maxiter: int, precondition: Callable | None = None):
+    """Solve the asymmetric K P = f by right-preconditioned restarted GMRES(restart): our own Arnoldi loop.
+
+    Why not `jax.scipy.sparse.linalg.gmres` (`solve_gmres`): it preconditions from the left, so it can only stop
+    on the preconditioned residual ||M (f - K P)||, and it does not say how many steps it took; here the
+    residual estimate inside a cycle is the true one, so a solve stops at the first Arnoldi step that meets
+    ||f - K P|| <= tol ||f|| (checked again on the true residual after each cycle), counts its steps and takes
+    at most `maxiter` of them, as PCG.
+    Wrapped in `custom_linear_solve`; the transposed solve runs the same on K^T.
+    """
+    f, x0, precondition = _start(system, f, x0, precondition)
+
+    def cycles(mv, b, x_start):
+        thresh = tol * jnp.sqrt(jnp.vdot(b, b))
+
+        def cond(c):
+            _, _, res, steps = c
+            return (res > thresh) & (steps < maxiter)
+
+        def body(c):
+            x, r, res, steps = c
+            x, k = _fgmres_cycle(mv, precondition, x, r, res, thresh, restart, maxiter - steps)
+            r = b - mv(x)
+            return x, r, jnp.sqrt(jnp.vdot(r, r)), steps + k
+
+        r0 = b - mv(x_start)
+        x, *_, steps = jax.lax.while_loop(cond, body, (x_start, r0, jnp.sqrt(jnp.vdot(r0, r0)), jnp.asarray(0)))
+        return x, steps
+
+    p, iters = jax.lax.custom_linear_solve(system.matvec, f, lambda mv, b: cycles(mv, b, x0),
+                                           lambda mv, b: cycles(mv, b, jnp.zeros_like(b)), has_aux=True)
     return p, _info(system, f, p, iters, tol)
 
 

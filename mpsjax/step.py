@@ -128,6 +128,7 @@ def make_pressure_solve(model: Model) -> Callable:
     asymmetric K), preconditioned by Jacobi or by the multigrid V-cycle: on the given hierarchy, else on one built
     from a constant copy of K at this call."""
     pc, layout = model.cfg.pressure, model.multigrid
+    gmres = ppe.solve_fgmres if model.cfg.multires.gmres == "fgmres" else ppe.solve_gmres
 
     def pressure_solve(system: ppe.PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, position: jnp.ndarray,
                        hierarchy: multigrid.Hierarchy | None = None, coupling: multigrid.Coupling | None = None):
@@ -142,8 +143,7 @@ def make_pressure_solve(model: Model) -> Callable:
             coupling = None if coupling is None else jax.lax.stop_gradient(coupling)
             precondition = multigrid.make_preconditioner(layout, hier, k.matvec, k.diag, k.unknown, coupling)
         if model.multires:
-            return ppe.solve_gmres(system, f, x0, pc.tolerance, model.cfg.multires.restart, pc.max_iterations,
-                                   precondition)
+            return gmres(system, f, x0, pc.tolerance, model.cfg.multires.restart, pc.max_iterations, precondition)
         return ppe.solve(system, f, x0, pc.tolerance, pc.max_iterations, precondition)
 
     return pressure_solve

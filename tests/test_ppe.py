@@ -97,3 +97,49 @@ def test_default_tolerance_keeps_dam_break_pressure_within_a_thousandth_of_rho_g
     assert bool(info.converged) and int(info.iterations) < int(info_ref.iterations)
     assert float(jnp.max(jnp.abs(p_ref))) > 0.5 * rho_g_h
     assert float(jnp.max(jnp.abs(p - p_ref))) <= 1e-3 * rho_g_h
+
+
+def _asymmetric(sys_):
+    """The tiny tank's K with every off-diagonal entry scaled by its own factor in [0.7, 1]: asymmetric, still
+    diagonally dominant (as the multiresolution K, whose border rows reach coarse unknowns by halves)."""
+    rng = np.random.default_rng(1)
+    scale = jnp.asarray(rng.uniform(0.7, 1.0, sys_.offdiag.shape))
+    return ppe.PoissonSystem(idx=sys_.idx, offdiag=sys_.offdiag * scale, diag=sys_.diag, unknown=sys_.unknown)
+
+
+def test_fgmres_solves_an_asymmetric_system_through_restarts_and_counts_its_steps(system):
+    sys_, unknown = system
+    k = _asymmetric(sys_)
+    dense = _dense(k)
+    assert np.abs(dense - dense.T).max() > 0.1 * np.abs(dense - np.diag(np.diag(dense))).max()
+    rng = np.random.default_rng(0)
+    p_true = jnp.where(unknown, jnp.asarray(rng.uniform(0, 1000, unknown.shape[0])), 0.0)
+    f = k.matvec(p_true)
+    p, info = ppe.solve_fgmres(k, f, jnp.zeros_like(f), 1e-10, 8, 2000)
+    assert bool(info.converged) and float(info.residual) <= 1e-10 * 1.001
+    np.testing.assert_allclose(np.asarray(p), np.asarray(p_true), rtol=0, atol=1e-5)
+    steps = int(info.iterations)
+    assert steps > 8  # it restarted
+    p_jax, info_jax = ppe.solve_gmres(k, f, jnp.zeros_like(f), 1e-10, 8, 2000)
+    assert bool(info_jax.converged) and int(info_jax.iterations) % 8 == 0
+    assert steps <= int(info_jax.iterations)  # stops at the step, not at the end of the cycle
+    # the Jacobi-preconditioned residual estimate is the true residual: one step fewer would not have met tol
+    _, short = ppe.solve_fgmres(k, f, jnp.zeros_like(f), 1e-10, 8, steps - 1)
+    assert float(short.residual) > 1e-10 and int(short.iterations) == steps - 1
+    _, warm = ppe.solve_fgmres(k, f, p_true, 1e-10, 8, 2000)
+    assert int(warm.iterations) == 0 and bool(warm.converged)
+
+
+def test_fgmres_gradient_through_the_solve_matches_finite_differences(system):
+    sys_, unknown = system
+    k = _asymmetric(sys_)
+    f0 = jnp.where(unknown, 1.0, 0.0)
+    c = jnp.where(unknown, jnp.linspace(0, 1, f0.shape[0]), 0.0)
+
+    def loss(scale):
+        p, _ = ppe.solve_fgmres(k, scale * f0 + c, jnp.zeros_like(f0), 1e-12, 20, 4000)
+        return jnp.vdot(c, p)
+
+    g = jax.grad(loss)(2.0)
+    fd = (loss(2.0 + 1e-3) - loss(2.0 - 1e-3)) / 2e-3
+    assert float(g) == pytest.approx(float(fd), rel=1e-6)
