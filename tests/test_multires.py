@@ -241,7 +241,9 @@ def test_border_matrix_splits_fictitious_entries_between_parents_and_gmres_solve
     p, info = ppe.solve_gmres(system, f, jnp.zeros(n), 1e-10, 30, 5000)
     assert bool(info.converged) and int(info.iterations) > 0 and int(info.iterations) % 30 == 0
     np.testing.assert_allclose(np.asarray(p), np.linalg.solve(dense, np.asarray(f)), rtol=1e-7, atol=1e-9)
-
+    p, info = ppe.solve_fgmres(system, f, jnp.zeros(n), 1e-10, 30, 5000)
+    assert bool(info.converged) and int(info.iterations) > 0
+    np.testing.assert_allclose(np.asarray(p), np.linalg.solve(dense, np.asarray(f)), rtol=1e-7, atol=1e-9)
 
 def test_multires_pressure_of_the_fine_half_matches_the_single_resolution_bvp():
     bvp = _load("multires_bvp")
