@@ -376,12 +376,11 @@ class BorderMapping:
         # rows with a fictitious neighbour: as many as the band has coarse sites within a fine radius (x 4 fine
         # rows per coarse site), so that fluid filling the band later still fits
         rows_cap = max(int(n_rows), int(np.sum((d_site > 0) & (d_site < self.band_coarse))) * 4)
-        width = max(int(dens_f * mult) + extra, int(dens_c * mult) + extra)
-        near_w = 0 if probe.near is None else min(width, int(np.asarray(probe.near < m).sum(axis=1).max() * mult)
-                                                  + extra)
-        caps = (cell_f, cell_c, int(dens_f * mult) + extra, int(dens_c * mult) + extra, band, fict,
-                max(1, int(fict_row * mult) + extra), min(max(1, nf), max(8, int(rows_cap * mult) + extra)),
-                near_w)
+        width_f, width_c = int(dens_f * mult) + extra, int(dens_c * mult) + extra
+        near_w = 0 if probe.near is None else min(max(width_f, width_c),
+                                                  int(np.asarray(probe.near < m).sum(axis=1).max() * mult) + extra)
+        caps = (cell_f, cell_c, width_f, width_c, band, fict, max(1, int(fict_row * mult) + extra),
+                min(max(1, nf), max(8, int(rows_cap * mult) + extra)), near_w)
         table, _ = mapped(caps)
         return table
 
