@@ -508,17 +508,34 @@ def convert(mapping: BorderMapping, fluid_slot: np.ndarray, position: jnp.ndarra
     lf = mapping.l_fine
     dtype = position.dtype
     lo, hi = jnp.asarray(mapping.lo, dtype), jnp.asarray(mapping.hi, dtype)
-    slot = jnp.arange(n)
-    fine = slot < mapping.n_fine
+    fine = jnp.arange(n) < mapping.n_fine
     fluid = jnp.asarray(fluid_slot)
     dist, depth = _box_distances(position, lo, hi)
     inside = jnp.all((position > lo) & (position < hi), axis=1)
     hyst = 0.5 * lf
-    x, u, p = position, velocity, pressure
+    leave = active & fine & fluid & ~inside & (dist > hyst)
+    enter = active & ~fine & fluid & inside & (depth > hyst)
     nt = pnd if pnd is not None else jnp.zeros(n, dtype)
+    zero = jnp.zeros((), jnp.int32)
+    unchanged = Conversion(position=position, velocity=velocity, pressure=pressure, pnd=nt, active=active,
+                           merged=zero, split=zero, out_of_slots=jnp.asarray(False))
+    # the sort and scatters below only where a merge (four leavers in a block) or a split can happen
+    possible = (jnp.sum(leave) >= 4) | jnp.any(enter)
+    c = jax.lax.cond(possible, lambda: _merge_split(mapping, fluid, fine, leave, enter, position, velocity,
+                                                    pressure, nt, active, park, max_per_step),
+                     lambda: unchanged)
+    return c if pnd is not None else dataclasses.replace(c, pnd=None)
+
+
+def _merge_split(mapping: BorderMapping, fluid, fine, leave, enter, position, velocity, pressure, nt, active,
+                 park, max_per_step: int) -> Conversion:
+    """The resolution changes of `convert` for the particles flagged to leave (fine) or enter (coarse) the box."""
+    n = position.shape[0]
+    lf = mapping.l_fine
+    dtype = position.dtype
+    x, u, p = position, velocity, pressure
     g = max_per_step
     # ---- fine -> coarse: groups of four in one block
-    leave = active & fine & fluid & ~inside & (dist > hyst)
     block, _, nb = mapping._blocks(x)
     key = jnp.where(leave, block, nb)
     order = jnp.argsort(key)
@@ -542,7 +559,6 @@ def convert(mapping: BorderMapping, fluid_slot: np.ndarray, position: jnp.ndarra
     gone = jnp.zeros(n, bool).at[order].set(member)
     target = jnp.where(ok_g, cslot, n)
     # ---- coarse -> fine: one into four
-    enter = active & ~fine & fluid & inside & (depth > hyst)
     (src,) = jnp.nonzero(enter, size=g, fill_value=n)
     free_f = ~active & fine & fluid
     (fslot,) = jnp.nonzero(free_f, size=4 * g, fill_value=n)
@@ -566,8 +582,9 @@ def convert(mapping: BorderMapping, fluid_slot: np.ndarray, position: jnp.ndarra
     nt = nt.at[target].set(gn, mode="drop").at[child].set(jnp.repeat(nt[srcc], 4), mode="drop")
     act = act.at[target].set(True, mode="drop").at[child].set(True, mode="drop")
     short = (jnp.sum(leader) > jnp.sum(free_c)) | (jnp.sum(enter) > jnp.sum(free_f) // 4)
-    return Conversion(position=x, velocity=u, pressure=p, pnd=nt if pnd is not None else None, active=act,
-                      merged=jnp.sum(ok_g), split=jnp.sum(ok_s), out_of_slots=short)
+    return Conversion(position=x, velocity=u, pressure=p, pnd=nt, active=act,
+                      merged=jnp.sum(ok_g).astype(jnp.int32), split=jnp.sum(ok_s).astype(jnp.int32),
+                      out_of_slots=short)
 
 
 @jax.tree_util.register_dataclass
