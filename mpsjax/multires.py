@@ -376,7 +376,15 @@ class BorderMapping:
         # rows with a fictitious neighbour: as many as the band has coarse sites within a fine radius (x 4 fine
         # rows per coarse site), so that fluid filling the band later still fits
         rows_cap = max(int(n_rows), int(np.sum((d_site > 0) & (d_site < self.band_coarse))) * 4)
+        # rows at least as wide as a full lattice of their resolution needs (what a single-resolution table gets
+        # from its first, full lattice): an empty fine box or a dry border at the start would otherwise size them
+        # too small, and the first flow across would overflow and re-allocate (a recompile of the whole step)
+        dim = x.shape[1]
+        dens_f = max(dens_f, lattice_row_count(self.radius_fine / self.l_fine, dim))
+        dens_c = max(dens_c, lattice_row_count(self.radius_coarse / lc, dim))
         width_f, width_c = int(dens_f * mult) + extra, int(dens_c * mult) + extra
+        # a fine row has fictitious neighbours on the coarse side only: half of a full row across a straight border
+        fict_row = max(fict_row, int(np.ceil(0.5 * dens_f)))
         near_w = 0 if probe.near is None else min(max(width_f, width_c),
                                                   int(np.asarray(probe.near < m).sum(axis=1).max() * mult) + extra)
         caps = (cell_f, cell_c, width_f, width_c, band, fict, max(1, int(fict_row * mult) + extra),
@@ -459,6 +467,13 @@ class BorderMapping:
         if table.near is None:
             return None
         return self._geometry(position, table, table.near, self._site_fade(position, table))
+
+
+def lattice_row_count(radius: float, dim: int) -> int:
+    """Neighbours of a node of a full square lattice of unit spacing closer than `radius` (itself excluded)."""
+    k = int(np.ceil(radius))
+    g = np.stack(np.meshgrid(*[np.arange(-k, k + 1)] * dim, indexing="ij"), axis=-1).reshape(-1, dim)
+    return int(np.sum(np.sum(g * g, axis=1) < radius * radius)) - 1
 
 
 def fictitious_fade(d: jnp.ndarray, window: tuple[float, float] | None = None) -> jnp.ndarray:
