@@ -57,7 +57,8 @@ def _snap(l0: float) -> float:
 
 
 def time_steps(cfg, steps: int) -> dict:
-    """Mean seconds per step over `steps` steps after one warm-up (compile) step."""
+    """Mean seconds per step over `steps` steps after one warm-up (compile) step (and the median, the fastest and
+    every step's time: the work of a step is deterministic, so their spread is the machine's noise)."""
     model, state, params = build_model(cfg)
     t0 = time.perf_counter()
     nbrs = allocate_neighbors(model, state)
@@ -73,7 +74,8 @@ def time_steps(cfg, steps: int) -> dict:
         times.append(time.perf_counter() - t)
         its.append(int(d.ppe_iterations))
     return {"n_particles": model.n_particles, "n_fluid": model.n_fluid, "step_s": float(np.mean(times)),
-            "step_s_min": float(np.min(times)), "ppe_iterations": float(np.mean(its)),
+            "step_s_min": float(np.min(times)), "step_s_median": float(np.median(times)),
+            "step_s_each": [float(t) for t in times], "ppe_iterations": float(np.mean(its)),
             "overflow": bool(nbrs.did_buffer_overflow), "warmup_s": warm}
 
 
@@ -119,6 +121,7 @@ def main(argv: list[str] | None = None) -> dict:
     if "all_fine" in su and "fine_25pct" in su:
         result["n_fine_equivalent"] = su["all_fine"]["n_particles"]
         result["speedup_75pct_coarse"] = su["all_fine"]["step_s"] / su["fine_25pct"]["step_s"]
+        result["speedup_75pct_coarse_median"] = su["all_fine"]["step_s_median"] / su["fine_25pct"]["step_s_median"]
     (args.out / "multires_perf.json").write_text(json.dumps(result, indent=2))
     plot(result, args.out / "multires_perf.png")
     json.dump({k: v for k, v in result.items() if k not in ("setups", "size_sweep")}, sys.stdout, indent=2)
