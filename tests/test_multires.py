@@ -378,6 +378,9 @@ def test_a_small_dam_break_flows_across_the_border_conserving_fluid_volume(tmp_p
     d = res.diagnostics
     assert d["converted"].sum() >= 40  # coarse particles split as the front enters the fine region
     assert not d["overflow"].any() and d["ppe_converged"].all()
+    # the fine box is empty at the start: the map's first capacities must still hold the flow across the border
+    # (a re-allocation recompiles the whole step; before the lattice floors this run needed one)
+    assert res.reallocations == 0
     with h5py.File(res.path) as f:
         vols = []
         for name in sorted(f["snapshots"]):
