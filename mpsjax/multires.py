@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mpsjax.kernel import lattice_constants
 from mpsjax.neighbors import (
     CellGrid,
     Pairs,
@@ -380,8 +381,8 @@ class BorderMapping:
         # from its first, full lattice): an empty fine box or a dry border at the start would otherwise size them
         # too small, and the first flow across would overflow and re-allocate (a recompile of the whole step)
         dim = x.shape[1]
-        dens_f = max(dens_f, lattice_row_count(self.radius_fine / self.l_fine, dim))
-        dens_c = max(dens_c, lattice_row_count(self.radius_coarse / lc, dim))
+        dens_f = max(dens_f, lattice_constants(self.radius_fine / self.l_fine, 1.0, dim).count)
+        dens_c = max(dens_c, lattice_constants(self.radius_coarse / lc, 1.0, dim).count)
         width_f, width_c = int(dens_f * mult) + extra, int(dens_c * mult) + extra
         # a fine row has fictitious neighbours on the coarse side only: half of a full row across a straight border
         fict_row = max(fict_row, int(np.ceil(0.5 * dens_f)))
@@ -467,13 +468,6 @@ class BorderMapping:
         if table.near is None:
             return None
         return self._geometry(position, table, table.near, self._site_fade(position, table))
-
-
-def lattice_row_count(radius: float, dim: int) -> int:
-    """Neighbours of a node of a full square lattice of unit spacing closer than `radius` (itself excluded)."""
-    k = int(np.ceil(radius))
-    g = np.stack(np.meshgrid(*[np.arange(-k, k + 1)] * dim, indexing="ij"), axis=-1).reshape(-1, dim)
-    return int(np.sum(np.sum(g * g, axis=1) < radius * radius)) - 1
 
 
 def fictitious_fade(d: jnp.ndarray, window: tuple[float, float] | None = None) -> jnp.ndarray:
