@@ -20,4 +20,4 @@ if os.environ.get("MPSJAX_TEST_COMPILE_CACHE", "").strip().lower() not in ("none
         os.environ[_SHARED] = tempfile.mkdtemp(prefix="mpsjax-test-xla-")
         atexit.register(shutil.rmtree, os.environ[_SHARED], ignore_errors=True)
     jax.config.update("jax_compilation_cache_dir", os.environ[_SHARED])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
