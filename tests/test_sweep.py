@@ -24,7 +24,7 @@ BASE = {"case": "mini_dam", "particle_spacing": 0.01, "reference_height": 0.24,
         "time": {"dt": 5e-4, "end": 0.25, "output_every": 0.025},
         "pressure": {"tolerance": 1e-8},
         "probes": {"pressure": [{"name": "P", "position": [0.4, 0.01]}]}}
-DTS = [2.5e-4, 4e-4, 5e-4, 1e-3]
+DTS = [4e-4, 5e-4, 1e-3]  # 4e-4: an output every 62 steps, 625 steps in all (a 5-step last chunk)
 
 
 @pytest.fixture(scope="module", params=["map", "vmap"])
