@@ -4,9 +4,10 @@
 
 Runs the case to `--warm` s (`simulate.run`), then times, each jitted alone on that state (median of
 `--repeat` calls, compile excluded): the four stages of `step.make_substages` and, inside them, the pair
-geometry at r*, PND, neighbour count, divergence, collision, the multigrid hierarchy build, one V-cycle, one
-PPE matrix-vector product and one bare gather over the neighbour table, and the V-cycle with a `Coupling` (one
-fine product fewer) and the coupling's own cost. `benchmarks/run.py` gives the stage table per size; this script
+geometry at r*, PND, neighbour count, divergence, collision, a forced neighbour rebuild (and apart, the cell
+table and the near sub-table), the multigrid hierarchy build, one V-cycle, one PPE matrix-vector product and one
+bare gather over the neighbour table, and the V-cycle with a `Coupling` (one fine product fewer) and the
+coupling's own cost. `benchmarks/run.py` gives the stage table per size; this script
 splits the stages of one size. Prints and writes DIR/stage_breakdown.json.
 """
 
@@ -27,7 +28,7 @@ from mpsjax.collision import collide
 from mpsjax.config import load_config
 from mpsjax.geometry import FLUID
 from mpsjax.model import make_params
-from mpsjax.neighbors import gather
+from mpsjax.neighbors import build_table, gather, near_rows
 from mpsjax.operators import divergence, neighbour_count, number_density
 from mpsjax.simulate import allocate_neighbors, run
 from mpsjax.step import make_substages
@@ -73,6 +74,15 @@ def main() -> None:
       pred.u_star, ps)
     t("prepare/collision", lambda u, q: collide(u, q, fluid, col.distance * model.l0, col.restitution, 1.0),
       pred.u_star, ps)
+    search = model.search
+    t("neighbour rebuild", search.rebuild, pred.r_star, nbrs)
+    if search.grid is not None:  # the cells builder: the table itself, then the near sub-table from it
+        x = pred.r_star - jnp.asarray(search.origin, pred.r_star.dtype)
+        t("neighbour rebuild/cell table", lambda y: build_table(search.grid, y, search.cutoff + search.skin,
+                                                                nbrs.cell_capacity, nbrs.idx.shape[1]), x)
+        if nbrs.near is not None:
+            t("neighbour rebuild/near rows", lambda y, i: near_rows(y, i, search.near_cutoff + search.skin,
+                                                                    nbrs.near.shape[1]), x, nbrs.idx)
     t("PPE/matvec", lambda s, x: s.matvec(x), k, prob.rhs)
     t("bare gather (N, K)", lambda x, i: jnp.sum(gather(x, i), axis=1), prob.rhs, k.idx)
     if layout is not None:

@@ -152,27 +152,20 @@ def compact_rows(keep: jnp.ndarray, width: int, *arrays: jnp.ndarray, fill=None)
     """Pack the kept entries of every row of (N, M) arrays, in order, into `width` slots (jittable).
 
     Returns (packed arrays, largest kept count); rows with more than `width` kept entries lose the rest, so the
-    caller flags overflow when the count exceeds `width`. Slot k of row i is the first position whose running
-    count of kept entries reaches k + 1, found by a binary search: a flat gather per halving, which on the CPU is
-    cheaper than a scatter or a per-row sort.
+    caller flags overflow when the count exceeds `width`. The running count of kept entries gives each kept
+    entry its slot, and one scatter per array writes it there (entries past `width` and the dropped ones fall
+    outside and are discarded). On the CPU this beats the binary search over the running count that it replaced
+    (a gather per halving): the 5 mm dam break's cell table 26.8 -> 16.4 ms, its near rows 8.0 -> 4.6 ms
+    (`benchmarks/stage_breakdown.py`).
     """
     n, m = keep.shape
-    count = jnp.cumsum(keep, axis=1, dtype=jnp.int32).ravel()
-    base = (jnp.arange(n, dtype=jnp.int32) * m)[:, None]
-    target = jnp.arange(1, width + 1, dtype=jnp.int32)[None]
-    lo = jnp.zeros((n, width), jnp.int32)
-    hi = jnp.full((n, width), m - 1, jnp.int32)
-    for _ in range(int(np.ceil(np.log2(max(m, 2)))) + 1):
-        mid = (lo + hi) // 2
-        right = count[base + mid] < target
-        lo = jnp.where(right, mid + 1, lo)
-        hi = jnp.where(right, hi, mid)
-    total = count[base[:, 0] + m - 1]
-    src = base + jnp.minimum(lo, m - 1)
-    present = target <= total[:, None]
+    count = jnp.cumsum(keep, axis=1, dtype=jnp.int32)
+    col = jnp.where(keep, count - 1, width)  # column `width` is outside the packed rows: dropped
+    rows = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], (n, m))
     fill = (0,) * len(arrays) if fill is None else fill
-    packed = tuple(jnp.where(present, a.ravel()[src], f) for a, f in zip(arrays, fill, strict=True))
-    return packed, jnp.max(total)
+    packed = tuple(jnp.full((n, width), f, a.dtype).at[rows, col].set(a, mode="drop")
+                   for a, f in zip(arrays, fill, strict=True))
+    return packed, jnp.max(count[:, -1])
 
 
 def _cell_counts(grid: CellGrid, x: np.ndarray) -> int:
