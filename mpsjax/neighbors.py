@@ -178,8 +178,8 @@ def build_table(grid: CellGrid, x: jnp.ndarray, radius: float, cell_capacity: in
     """Neighbour rows within `radius` (self excluded) by a sorted cell list; returns (idx, overflow), jittable.
 
     Particles are sorted by cell; every particle reads the 3^d cells around its own (`cell_capacity` slots each),
-    keeps the candidates closer than `radius`, and the kept ones are packed into `width` slots by a binary search
-    on their running count (a gather per step of the search: on the CPU cheaper than a scatter or a row sort).
+    keeps the candidates closer than `radius`, and the kept ones are packed in order into `width` slots
+    (`compact_rows`: a scatter at their running count).
     """
     n = x.shape[0]
     return build_pairs(grid, x, x, radius, cell_capacity, width, self_index=jnp.arange(n, dtype=jnp.int32))
