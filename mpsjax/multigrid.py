@@ -99,7 +99,7 @@ def _coarsen(a: jnp.ndarray, fine: GridLevel, coarse: GridLevel) -> jnp.ndarray:
     """Galerkin operator of 2^d aggregation: A_c[I, J] = sum of A[i, j] over children i of I and j of J.
 
     The (child, fine slot) -> coarse slot sums are one product with a constant 0/1 matrix: one dot in the
-    program instead of 2^d x S_fine scatters (the 5 mm dam-break chunk compiles in 6 s instead of 8.5 s)."""
+    program instead of 2^d x S_fine scatters (5 mm start-up to the first chunk 13 -> 11 s, `benchmarks/startup.py`)."""
     d = len(fine.shape)
     pad = [(0, 2 * c - f) for f, c in zip(fine.shape, coarse.shape, strict=True)] + [(0, 0)]
     a = jnp.pad(a, pad)
