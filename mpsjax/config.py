@@ -156,6 +156,9 @@ class MultigridConfig:
     sweeps: int = _spec(1, lo=1, hi=8, doc="damped-Jacobi sweeps before and after each coarse correction")
     omega: float = _spec(0.8, lo=0.0, hi=1.0, lo_open=True, doc="damped-Jacobi weight")
     coarsest: int = _spec(10, lo=1, hi=2000, doc="cells at most on the coarsest level (solved exactly)")
+    overcorrection: float = _spec(1.5, lo=0.0, hi=1.99, lo_open=True,
+                                  doc="factor on each coarse correction (aggregation under-corrects; < 2 keeps "
+                                      "the V-cycle SPD)")
     refresh: int = _spec(10, lo=1, hi=10000, doc="steps between rebuilds of the hierarchy (1 = every step; "
                          "the preconditioner only: the pressure keeps the PCG tolerance)")
     coupled: bool = _spec(True, doc="residual after the coarse correction from K P in stencil form: one "

@@ -6,7 +6,11 @@ the particle matrix by segment sums every step, and stored as a (2m+1)^d stencil
 Coarser levels aggregate 2^d cells (Galerkin again, now a 3^d stencil) until at most `coarsest` cells remain,
 which are solved exactly (dense inverse from a Cholesky factor). Smoothing is damped Jacobi, the same number of
 sweeps before and after the coarse correction, so the cycle is a symmetric positive definite preconditioner for
-CG. Grid cells without unknowns are identity rows that never receive a residual. Everything has a static shape,
+CG. Every coarse correction is scaled by `overcorrection` (default 1.5): a piecewise-constant aggregation
+under-corrects the smooth error, and any factor in (0, 2) keeps each level's correction a convergent symmetric
+iteration, hence the cycle SPD (tested up to 1.9). PCG iterations per step of the 5 mm dam break over its first
+0.4 s: 12.3 unscaled, 9.9 at 1.3, 9.7 at 1.4-1.6, 10.2 at 1.8 (over the whole 1 s at 1.5: 11.6 -> 10.3).
+Grid cells without unknowns are identity rows that never receive a residual. Everything has a static shape,
 so the cycle runs under jit, vmap (batched sweeps) and inside `custom_linear_solve`. With a `Coupling` (K P of
 the step in stencil form, `coupling`), the residual after the coarse correction comes from K x + (K P) e instead
 of a new product K (x + P e): one fine-level product fewer per cycle.
@@ -53,11 +57,12 @@ class MultigridLayout:
     coarse_map: tuple  # numpy (rows, cols, stencil slot) of the coarsest level's dense matrix
     symmetric: bool = True  # K symmetric (single resolution): coarsest inverse from Cholesky, else from LU
     coupled: bool = False  # residual after the coarse correction from K P in stencil form (`Coupling`)
+    overcorrection: float = 1.5  # factor on every coarse correction (0 < a < 2 keeps the cycle SPD)
 
 
 def make_layout(origin: np.ndarray, box: np.ndarray, l0: float, re_lap: float, cell: float = 4.0,
                 coarsest: int = 10, omega: float = 0.8, sweeps: int = 1, symmetric: bool = True,
-                coupled: bool = False) -> MultigridLayout:
+                coupled: bool = False, overcorrection: float = 1.5) -> MultigridLayout:
     """Grid levels over the box [origin, origin + box]: cells of side `cell` l0, then 2^d aggregation.
 
     `re_lap` is the longest reach of a matrix row; `symmetric=False` (multiresolution) inverts the coarsest
@@ -81,7 +86,8 @@ def make_layout(origin: np.ndarray, box: np.ndarray, l0: float, re_lap: float, c
                 slots.append(s)
     coarse_map = (np.array(rows), np.array(cols), np.array(slots))
     return MultigridLayout(origin=np.asarray(origin, np.float64), h=h, levels=tuple(levels), omega=omega,
-                           sweeps=sweeps, coarse_map=coarse_map, symmetric=symmetric, coupled=coupled)
+                           sweeps=sweeps, coarse_map=coarse_map, symmetric=symmetric, coupled=coupled,
+                           overcorrection=overcorrection)
 
 
 def _stencil_apply(a: jnp.ndarray, x: jnp.ndarray, level: GridLevel) -> jnp.ndarray:
@@ -298,7 +304,7 @@ def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callab
     operator to rounding where `coupled.exact` (`refreshed` rebuilds the hierarchy where it is not, and one built
     at the positions of K is). No branch on it here: under vmap a branch would run both sides."""
     levels = layout.levels
-    omega, sweeps = layout.omega, layout.sweeps
+    omega, sweeps, over = layout.omega, layout.sweeps, layout.overcorrection
     n_cells = levels[0].size
     fine_dinv = jnp.where(unknown, 1.0 / diag, 0.0)
 
@@ -348,13 +354,13 @@ def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callab
 
         x = smooth(apply, dinv, b, jnp.zeros_like(b))
         rc = restrict_grid(b - apply(x), lv, levels[k + 1])
-        x = x + prolong_grid(grid_cycle(k + 1, rc), lv, levels[k + 1])
+        x = x + prolong_grid(over * grid_cycle(k + 1, rc), lv, levels[k + 1])
         return smooth(apply, dinv, b, x)
 
     def cycle(r):
         x = smooth(matvec, fine_dinv, r, jnp.zeros_like(r))
         rc = restrict_particles(r - matvec(x)).reshape(levels[0].shape)
-        x = x + jnp.where(unknown, prolong_particles(grid_cycle(0, rc)), 0.0)
+        x = x + jnp.where(unknown, prolong_particles(over * grid_cycle(0, rc)), 0.0)
         x = smooth(matvec, fine_dinv, r, x)
         return jnp.where(unknown, x, r)  # identity rows stay the identity
 
@@ -363,7 +369,7 @@ def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callab
         for _ in range(sweeps):
             x = x + omega * fine_dinv * (r - kx)
             kx = matvec(x)
-        e = grid_cycle(0, restrict_particles(r - kx).reshape(levels[0].shape))
+        e = over * grid_cycle(0, restrict_particles(r - kx).reshape(levels[0].shape))
         x = x + jnp.where(unknown, prolong_particles(e), 0.0)
         kx = kx + apply_coupling(layout, coupled, e)
         for s in range(sweeps):

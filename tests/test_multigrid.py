@@ -47,11 +47,11 @@ def _stencil_matrix(a, level):
     return dense, outside
 
 
-@pytest.mark.parametrize("cell", [2.0, 4.0])
-def test_cycle_is_symmetric_positive_definite(cell):
+@pytest.mark.parametrize(("cell", "over"), [(2.0, 1.5), (4.0, 1.0), (4.0, 1.5), (4.0, 1.9)])
+def test_cycle_is_symmetric_positive_definite(cell, over):
     model, pos, k = _system(dict(TANK, particle_spacing=0.02), perturb=0.2)
     lay = multigrid.make_layout(model.search.origin, model.search.box, model.l0, model.c_lap.re, cell=cell,
-                                coarsest=8)
+                                coarsest=8, overcorrection=over)
     assert len(lay.levels) >= 2  # the test exercises grid-to-grid coarsening too
     hier = multigrid.build(lay, pos, k.idx, k.offdiag, k.diag, k.unknown)
     cycle = jax.jit(multigrid.make_preconditioner(lay, hier, k.matvec, k.diag, k.unknown))
@@ -109,6 +109,24 @@ def test_multigrid_pcg_matches_jacobi_in_far_fewer_iterations():
     assert bool(info_j.converged) and bool(info_m.converged)
     assert float(jnp.max(jnp.abs(p_m - p_j))) < 1e-7 * float(jnp.max(jnp.abs(p_j)))
     assert int(info_m.iterations) * 3 <= int(info_j.iterations)
+
+
+def test_overcorrected_cycle_takes_fewer_pcg_iterations_than_the_plain_one():
+    """Piecewise-constant aggregation under-corrects; scaling each coarse correction by 1.5 (the default) speeds
+    PCG up (the 5 mm dam break: 12.3 -> 9.7 iterations per step over its first 0.4 s)."""
+    deep = dict(TANK, tank={"length": 0.8, "height": 0.5}, fluid={"blocks": [[0, 0, 0.8, 0.4]]})
+    model, pos, k = _system(deep, perturb=0.02)
+    f = jnp.where(k.unknown, 1.0 + jax.random.uniform(jax.random.PRNGKey(1), pos[:, 0].shape), 0.0)
+    its = {}
+    for over in (1.0, 1.5):
+        lay = multigrid.make_layout(model.search.origin, model.search.box, model.l0, model.c_lap.re,
+                                    overcorrection=over)
+        hier = multigrid.build(lay, pos, k.idx, k.offdiag, k.diag, k.unknown)
+        pre = multigrid.make_preconditioner(lay, hier, k.matvec, k.diag, k.unknown)
+        _, info = ppe.solve(k, f, jnp.zeros_like(f), 1e-8, 500, pre)
+        assert bool(info.converged)
+        its[over] = int(info.iterations)
+    assert its[1.5] < its[1.0], its
 
 
 def test_dam_break_with_multigrid_equals_jacobi_run():
