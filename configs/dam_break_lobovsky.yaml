@@ -27,7 +27,7 @@ pressure:
   tolerance: 1.0e-4            # PCG relative residual (pressure within 2e-4 rho g H of an exact solve)
   preconditioner: multigrid    # multigrid (cell-aggregation V-cycle, ~7x fewer iterations here) | jacobi
 neighbors:
-  backend: cells               # cells (mpsjax sorted cell list) | jax-md (jax-md partition.neighbor_list)
+  backend: strips              # strips (mpsjax column strips) | cells (mpsjax sorted cell list) | jax-md
   skin: 0.45                   # extra search radius, l0: the table is kept until a particle moved skin/2
   near_table: true             # a second table within re_pnd/re_grad + skin for the short-range operators
 probes:

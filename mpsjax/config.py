@@ -124,9 +124,10 @@ class CollisionConfig:
 class NeighborConfig:
     skin: float = _spec(0.45, lo=0.0, hi=3.0, doc="extra search radius in l0 (list reused until moves > skin/2)")
     capacity_multiplier: float = _spec(1.3, lo=1.0, hi=4.0, doc="slots per row relative to the densest row")
-    backend: str = _spec("cells", choices=("cells", "jax-md"),
-                         doc="table builder: mpsjax's sorted cell list, or jax-md's partition.neighbor_list")
-    near_table: bool = _spec(True, doc="cells backend: a second table of the pairs within re_pnd / re_grad "
+    backend: str = _spec("strips", choices=("strips", "cells", "jax-md"),
+                         doc="table builder: mpsjax's column strips or sorted cell list, or jax-md's "
+                             "partition.neighbor_list")
+    near_table: bool = _spec(True, doc="strips / cells backends: a second table of the pairs within re_pnd / re_grad "
                                        "(+ skin), built with the first, for the short-range operators")
 
 

@@ -91,7 +91,8 @@ def gather_components(values: jnp.ndarray, idx: jnp.ndarray) -> jnp.ndarray:
 class NeighborTable:
     """A dense neighbour table built at `reference_position` (the mpsjax `cells` backend; fields as jax-md's).
 
-    `cell_capacity` (particles per search cell) is static: it fixes the shapes of the next rebuild.
+    `cell_capacity` (particles per search cell, or per column strip) is static: it fixes the shapes of the next
+    rebuild.
     """
 
     idx: jnp.ndarray  # (N, K) int32, padded with N
@@ -148,6 +149,93 @@ class CellGrid:
         return jnp.clip(jnp.floor(x / self.side).astype(jnp.int32), 0, hi)
 
 
+@dataclass(frozen=True)
+class StripGrid:
+    """Static search grid of strips: columns of side >= radius/2 across every axis but the last, each cut along
+    the last axis into slices of radius/8. Sorted by (column, slice), the particles of one column between two
+    heights are one contiguous run, so a particle's candidates are 5^(d-1) runs, one per column around it, each
+    spanning [y - radius, y + radius] to the slice: about 0.6 of the area of the 3^d cells of side radius."""
+
+    columns: tuple[int, ...]  # column counts along the first d - 1 axes
+    side: float  # column side
+    slices: int  # slices of each column along the last axis
+    height: float  # slice height
+    shifts: np.ndarray  # (5^(d-1), d-1) neighbouring-column offsets
+
+    @classmethod
+    def over(cls, box: np.ndarray, radius: float) -> StripGrid:
+        box = np.asarray(box, np.float64)
+        columns = tuple(max(1, int(np.floor(2.0 * b / radius))) for b in box[:-1])
+        side = float(max(box[a] / columns[a] for a in range(len(columns))))
+        height = radius / 8.0
+        shifts = np.array(list(itertools.product(range(-2, 3), repeat=len(columns))), dtype=np.int32)
+        return cls(columns=columns, side=side, slices=max(1, int(np.ceil(box[-1] / height))), height=height,
+                   shifts=shifts.reshape(len(shifts), len(columns)))
+
+    def column(self, x):
+        """(N,) flat column of every position (clipped into the grid); numpy or jax arrays."""
+        xp = jnp if isinstance(x, jnp.ndarray) else np
+        hi = np.asarray(self.columns) - 1
+        c = xp.clip(xp.floor(x[:, :-1] / self.side).astype(xp.int32), 0, hi)
+        return _ravel(xp, c, self.columns)
+
+    def slice(self, y):
+        xp = jnp if isinstance(y, jnp.ndarray) else np
+        return xp.clip(xp.floor(y / self.height).astype(xp.int32), 0, self.slices - 1)
+
+    def runs(self, queries, first, radius: float):
+        """(Q, S) start and stop, into the sorted order, of the run of every column around each query."""
+        xp = jnp if isinstance(queries, jnp.ndarray) else np
+        hi = np.asarray(self.columns, np.int32) - 1
+        c = xp.floor(queries[:, :-1] / self.side).astype(xp.int32)
+        c = xp.clip(c, 0, hi)[:, None, :] + xp.asarray(self.shifts)[None]
+        inside = xp.all((c >= 0) & (c <= hi), axis=-1)
+        col = _ravel(xp, xp.clip(c, 0, hi), self.columns)
+        y = queries[:, -1, None]
+        start = first[col * self.slices + self.slice(y - radius)]
+        stop = first[col * self.slices + self.slice(y + radius) + 1]
+        return start, xp.where(inside, stop, start)
+
+
+def _ravel(xp, c, shape):
+    """Row-major flat index of (..., k) integer coordinates in `shape` (k = len(shape); 0 when k = 0)."""
+    flat = xp.zeros(c.shape[:-1], xp.int32)
+    for a, n in enumerate(shape):
+        flat = flat * n + c[..., a]
+    return flat
+
+
+def _strip_counts(grid: StripGrid, x: np.ndarray, radius: float) -> int:
+    """Largest run of one column around any particle (the strip capacity a table needs), on the host."""
+    x = np.asarray(x)
+    key = grid.column(x) * grid.slices + grid.slice(x[:, -1])
+    first = np.concatenate([[0], np.cumsum(np.bincount(key, minlength=int(np.prod(grid.columns)) * grid.slices))])
+    start, stop = grid.runs(x, first, radius)
+    return int(np.max(stop - start))
+
+
+def build_strip_table(grid: StripGrid, x: jnp.ndarray, radius: float, capacity: int, width: int):
+    """Neighbour rows within `radius` (self excluded) from column strips; returns (idx, overflow), jittable.
+
+    Particles are sorted by (column, slice); every particle reads `capacity` slots of each of the 5^(d-1) runs
+    around it, keeps the candidates closer than `radius` and packs them in order into `width` slots
+    (`compact_rows`). Overflow: a run longer than `capacity` or a row with more than `width` pairs.
+    """
+    n = x.shape[0]
+    n_cells = int(np.prod(grid.columns)) * grid.slices
+    key = grid.column(x) * grid.slices + grid.slice(x[:, -1])
+    order = jnp.argsort(key).astype(jnp.int32)
+    count = jnp.zeros(n_cells, jnp.int32).at[key].add(1)
+    first = jnp.concatenate([jnp.zeros(1, jnp.int32), jnp.cumsum(count, dtype=jnp.int32)])
+    start, stop = grid.runs(x, first, radius)
+    pos = start[:, :, None] + jnp.arange(capacity, dtype=jnp.int32)[None, None]
+    cand = jnp.where(pos < stop[:, :, None], order[jnp.clip(pos, 0, n - 1)], n).reshape(n, -1)
+    keep = (cand < n) & (_squared_distances(x, x, cand) < radius * radius)
+    keep = keep & (cand != jnp.arange(n, dtype=jnp.int32)[:, None])
+    (idx,), total = compact_rows(keep, width, cand, fill=(n,))
+    return idx, (total > width) | (jnp.max(stop - start) > capacity)
+
+
 def compact_rows(keep: jnp.ndarray, width: int, *arrays: jnp.ndarray, fill=None):
     """Pack the kept entries of every row of (N, M) arrays, in order, into `width` slots (jittable).
 
@@ -174,13 +262,16 @@ def _cell_counts(grid: CellGrid, x: np.ndarray) -> int:
     return int(np.bincount(flat, minlength=int(np.prod(grid.shape))).max())
 
 
-def build_table(grid: CellGrid, x: jnp.ndarray, radius: float, cell_capacity: int, width: int):
+def build_table(grid: CellGrid | StripGrid, x: jnp.ndarray, radius: float, cell_capacity: int, width: int):
     """Neighbour rows within `radius` (self excluded) by a sorted cell list; returns (idx, overflow), jittable.
 
     Particles are sorted by cell; every particle reads the 3^d cells around its own (`cell_capacity` slots each),
     keeps the candidates closer than `radius`, and the kept ones are packed in order into `width` slots
-    (`compact_rows`: a scatter at their running count).
+    (`compact_rows`: a scatter at their running count). A `StripGrid` reads column strips instead
+    (`build_strip_table`; `cell_capacity` is then the slots of each strip).
     """
+    if isinstance(grid, StripGrid):
+        return build_strip_table(grid, x, radius, cell_capacity, width)
     n = x.shape[0]
     return build_pairs(grid, x, x, radius, cell_capacity, width, self_index=jnp.arange(n, dtype=jnp.int32))
 
@@ -234,13 +325,15 @@ def moved_past_half_skin(x: jnp.ndarray, reference: jnp.ndarray, skin: float) ->
 
 @dataclass(frozen=True)
 class NeighborSearch:
-    """Host-side factory of dense neighbour tables over the (shifted) tank box, by one of two backends.
+    """Host-side factory of dense neighbour tables over the (shifted) tank box, by one of three backends.
 
     `allocate` runs on the host and sizes the table; `update` is jittable and sets an overflow flag instead of
-    dropping pairs, which the driver checks after every scan chunk. Backend `cells` (default) is mpsjax's sorted
-    cell list (`build_table`); `jax-md` is jax-md's `partition.neighbor_list` (Dense). Both rebuild when a particle
-    has moved more than skin/2 since the last build and give the same neighbour sets (tested); `cells` rebuilds
-    about 2.7x faster on the CPU (measured 17 against 46 ms at 8 904 particles).
+    dropping pairs, which the driver checks after every scan chunk. Backend `strips` (default) reads column strips
+    (`build_strip_table`), `cells` mpsjax's sorted cell list (`build_table`), `jax-md` jax-md's
+    `partition.neighbor_list` (Dense). All rebuild when a particle has moved more than skin/2 since the last build
+    and give the same neighbour sets (tested); at 8 904 particles a rebuild took 17 ms with `cells` against 46 ms
+    with jax-md (2026-12-13), and `strips` 15.2 / 14.5 ms against 21.0 / 18.5 ms with `cells` (2026-12-18,
+    `benchmarks/stage_breakdown.py`, alternating runs).
     """
 
     origin: np.ndarray  # lower corner of the search box in physical coordinates
@@ -249,8 +342,8 @@ class NeighborSearch:
     skin: float  # extra radius; the table stays valid while every particle moved less than skin/2
     capacity_multiplier: float
     fn: object  # jax-md NeighborListFns (backend jax-md) or None
-    grid: CellGrid | None = None  # backend cells
-    near_cutoff: float | None = None  # backend cells: also keep the sub-table of pairs within this + skin
+    grid: CellGrid | StripGrid | None = None  # backends cells and strips
+    near_cutoff: float | None = None  # cells / strips: also keep the sub-table of pairs within this + skin
 
     @classmethod
     def create(
@@ -260,9 +353,10 @@ class NeighborSearch:
         margin = cutoff + skin
         origin = np.asarray(lower, np.float64) - margin
         box = np.asarray(upper, np.float64) - origin + margin
-        if backend == "cells":
+        if backend in ("cells", "strips"):
+            grid = (CellGrid if backend == "cells" else StripGrid).over(box, cutoff + skin)
             return cls(origin=origin, box=box, cutoff=cutoff, skin=skin, capacity_multiplier=capacity_multiplier,
-                       fn=None, grid=CellGrid.over(box, cutoff + skin),
+                       fn=None, grid=grid,
                        near_cutoff=near_cutoff if near_cutoff is not None and near_cutoff < cutoff else None)
         from jax_md import partition, space  # imported here: `import jax_md` takes some 7 s (jax_md.rigid_body)
 
@@ -283,7 +377,9 @@ class NeighborSearch:
         if self.grid is None:
             return self.fn.allocate(x, extra_capacity=extra_capacity)
         radius = self.cutoff + self.skin
-        cell_cap = max(1, int(np.ceil(_cell_counts(self.grid, np.asarray(x)) * self.capacity_multiplier))
+        densest = (_strip_counts(self.grid, np.asarray(x), radius) if isinstance(self.grid, StripGrid)
+                   else _cell_counts(self.grid, np.asarray(x)))
+        cell_cap = max(1, int(np.ceil(densest * self.capacity_multiplier))
                        + max(0, extra_capacity))
 
         def build(width: int):  # jitted: op by op, the build compiles some 140 small programs (8 s at 8 904)

@@ -22,9 +22,15 @@ def _rows(idx, n):
 
 @pytest.fixture(scope="module")
 def models():
-    cells, state, _ = build_model(load_config(MINI))
+    cells, state, _ = build_model(load_config(MINI, ["neighbors.backend=cells"]))
     jaxmd, _, _ = build_model(load_config(MINI, ["neighbors.backend=jax-md"]))
     return cells, jaxmd, state
+
+
+@pytest.fixture(scope="module")
+def strips():
+    model, _, _ = build_model(load_config(MINI, ["neighbors.backend=strips"]))
+    return model
 
 
 def _scrambled(model, state, amount):
@@ -47,6 +53,41 @@ def test_cells_backend_finds_the_same_pairs_as_jax_md(models, amount):
     radius = cells.search.cutoff + cells.search.skin
     want = [set(np.nonzero((row < radius) & (np.arange(n) != i))[0].tolist()) for i, row in enumerate(d)]
     assert _rows(a.idx, n) == want
+
+
+@pytest.mark.parametrize("amount", [0.0, 0.4])
+def test_strips_backend_finds_every_pair_within_the_radius_and_no_other(models, strips, amount):
+    """Column strips give the cell list's rows as sets, near sub-table included, and the brute-force pairs."""
+    cells, _, state = models
+    x = _scrambled(cells, state, amount * cells.l0)
+    a, b = cells.search.allocate(x), strips.search.allocate(x)
+    n = x.shape[0]
+    assert not bool(b.did_buffer_overflow)
+    assert len(strips.search.grid.shifts) == 5  # 2D: five columns of side >= radius/2 around each particle
+    assert _rows(b.idx, n) == _rows(a.idx, n) and _rows(b.near, n) == _rows(a.near, n)
+    d = np.linalg.norm(np.asarray(x)[:, None] - np.asarray(x)[None], axis=-1)
+    radius = strips.search.cutoff + strips.search.skin
+    assert _rows(b.idx, n) == [set(np.nonzero((row < radius) & (np.arange(n) != i))[0].tolist())
+                               for i, row in enumerate(d)]
+    moved = _scrambled(cells, state, (amount + 0.1) * cells.l0)  # a rebuild in the jitted update, same shapes
+    rebuilt = jax.jit(strips.search.rebuild)(moved, b)
+    assert not bool(rebuilt.did_buffer_overflow)
+    assert _rows(rebuilt.idx, n) == _rows(cells.search.allocate(moved).idx, n)
+
+
+def test_strips_backend_flags_a_full_strip_or_a_full_row(models, strips):
+    _, _, state = models
+    search = strips.search
+    n = state.position.shape[0]
+    roomy = search.allocate(state.position)
+    exact = dataclasses.replace(search, capacity_multiplier=1.0)
+    assert not bool(exact.allocate(state.position).did_buffer_overflow)
+    assert bool(exact.allocate(state.position, extra_capacity=-1).did_buffer_overflow)  # a strip or row one short
+    fluid = np.nonzero(strips.kind == 0)[0]
+    column = state.position.at[fluid[:60], 0].set(0.05)  # 60 particles crowded into one column
+    assert bool(search.rebuild(column, roomy).did_buffer_overflow)
+    assert not bool(search.rebuild(state.position, roomy).did_buffer_overflow)
+    assert int(jnp.max(jnp.sum(roomy.idx < n, axis=1))) <= roomy.idx.shape[1]
 
 
 def test_table_is_kept_for_small_moves_and_rebuilt_for_large_ones(models):
