@@ -26,6 +26,8 @@ pressure:
   gradient: corrected          # minimum-pressure gradient with a corrective matrix | minimum | plain
   tolerance: 1.0e-4            # relative residual, as in the single-resolution case (GMRES here)
   preconditioner: multigrid    # multigrid (cell-aggregation V-cycle) | jacobi, here for GMRES
+multigrid:
+  overcorrection: 1.0          # unscaled coarse corrections: 1.5 (the single-resolution default) took 8.8 instead of 8.0 GMRES steps here
 neighbors:
   skin: 0.6                    # l0; the single-resolution default is 0.45, the border-map results used 0.6
 multires:
