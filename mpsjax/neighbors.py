@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -89,7 +90,8 @@ def gather_components(values: jnp.ndarray, idx: jnp.ndarray) -> jnp.ndarray:
 
 @dataclass(frozen=True)
 class NeighborTable:
-    """A dense neighbour table built at `reference_position` (the mpsjax `cells` backend; fields as jax-md's).
+    """A dense neighbour table built at `reference_position` (mpsjax's `strips` and `cells` backends; fields as
+    jax-md's).
 
     `cell_capacity` (particles per search cell, or per column strip) is static: it fixes the shapes of the next
     rebuild.
@@ -172,46 +174,42 @@ class StripGrid:
         return cls(columns=columns, side=side, slices=max(1, int(np.ceil(box[-1] / height))), height=height,
                    shifts=shifts.reshape(len(shifts), len(columns)))
 
-    def column(self, x):
-        """(N,) flat column of every position (clipped into the grid); numpy or jax arrays."""
-        xp = jnp if isinstance(x, jnp.ndarray) else np
-        hi = np.asarray(self.columns) - 1
-        c = xp.clip(xp.floor(x[:, :-1] / self.side).astype(xp.int32), 0, hi)
-        return _ravel(xp, c, self.columns)
+    def keys(self, x: jnp.ndarray) -> jnp.ndarray:
+        """(N,) sort key of every position: its flat column, then its slice (both clipped into the grid)."""
+        return self._column(self._coords(x)) * self.slices + self._slice(x[:, -1])
 
-    def slice(self, y):
-        xp = jnp if isinstance(y, jnp.ndarray) else np
-        return xp.clip(xp.floor(y / self.height).astype(xp.int32), 0, self.slices - 1)
-
-    def runs(self, queries, first, radius: float):
-        """(Q, S) start and stop, into the sorted order, of the run of every column around each query."""
-        xp = jnp if isinstance(queries, jnp.ndarray) else np
-        hi = np.asarray(self.columns, np.int32) - 1
-        c = xp.floor(queries[:, :-1] / self.side).astype(xp.int32)
-        c = xp.clip(c, 0, hi)[:, None, :] + xp.asarray(self.shifts)[None]
-        inside = xp.all((c >= 0) & (c <= hi), axis=-1)
-        col = _ravel(xp, xp.clip(c, 0, hi), self.columns)
+    def runs(self, queries: jnp.ndarray, first: jnp.ndarray, radius: float):
+        """(Q, S) start and stop, into the sorted order, of the run of every column around each query; `first`
+        (n_keys + 1,) is the sorted position of each key's first particle (`first_of_keys`)."""
+        c = self._coords(queries)[:, None, :] + jnp.asarray(self.shifts)[None]
+        inside = jnp.all((c >= 0) & (c < jnp.asarray(self.columns, jnp.int32)), axis=-1)
+        base = self._column(c) * self.slices
         y = queries[:, -1, None]
-        start = first[col * self.slices + self.slice(y - radius)]
-        stop = first[col * self.slices + self.slice(y + radius) + 1]
-        return start, xp.where(inside, stop, start)
+        start = first[base + self._slice(y - radius)]
+        stop = first[base + self._slice(y + radius) + 1]
+        return start, jnp.where(inside, stop, start)
 
+    def first_of_keys(self, keys: jnp.ndarray) -> jnp.ndarray:
+        """Sorted position of the first particle of every key, and the particle count at the end."""
+        count = jnp.zeros(math.prod(self.columns) * self.slices, jnp.int32).at[keys].add(1)
+        return jnp.concatenate([jnp.zeros(1, jnp.int32), jnp.cumsum(count, dtype=jnp.int32)])
 
-def _ravel(xp, c, shape):
-    """Row-major flat index of (..., k) integer coordinates in `shape` (k = len(shape); 0 when k = 0)."""
-    flat = xp.zeros(c.shape[:-1], xp.int32)
-    for a, n in enumerate(shape):
-        flat = flat * n + c[..., a]
-    return flat
+    def _coords(self, x):
+        return jnp.clip(jnp.floor(x[:, :-1] / self.side).astype(jnp.int32), 0,
+                        jnp.asarray(self.columns, jnp.int32) - 1)
+
+    def _column(self, c):
+        return jnp.ravel_multi_index(tuple(jnp.moveaxis(c, -1, 0)), self.columns, mode="clip")
+
+    def _slice(self, y):
+        return jnp.clip(jnp.floor(y / self.height).astype(jnp.int32), 0, self.slices - 1)
 
 
 def _strip_counts(grid: StripGrid, x: np.ndarray, radius: float) -> int:
-    """Largest run of one column around any particle (the strip capacity a table needs), on the host."""
-    x = np.asarray(x)
-    key = grid.column(x) * grid.slices + grid.slice(x[:, -1])
-    first = np.concatenate([[0], np.cumsum(np.bincount(key, minlength=int(np.prod(grid.columns)) * grid.slices))])
-    start, stop = grid.runs(x, first, radius)
-    return int(np.max(stop - start))
+    """Largest run of one column around any particle: the strip capacity a table at x needs."""
+    x = jnp.asarray(x)
+    start, stop = grid.runs(x, grid.first_of_keys(grid.keys(x)), radius)
+    return int(jnp.max(stop - start))
 
 
 def build_strip_table(grid: StripGrid, x: jnp.ndarray, radius: float, capacity: int, width: int):
@@ -222,12 +220,9 @@ def build_strip_table(grid: StripGrid, x: jnp.ndarray, radius: float, capacity: 
     (`compact_rows`). Overflow: a run longer than `capacity` or a row with more than `width` pairs.
     """
     n = x.shape[0]
-    n_cells = int(np.prod(grid.columns)) * grid.slices
-    key = grid.column(x) * grid.slices + grid.slice(x[:, -1])
-    order = jnp.argsort(key).astype(jnp.int32)
-    count = jnp.zeros(n_cells, jnp.int32).at[key].add(1)
-    first = jnp.concatenate([jnp.zeros(1, jnp.int32), jnp.cumsum(count, dtype=jnp.int32)])
-    start, stop = grid.runs(x, first, radius)
+    keys = grid.keys(x)
+    order = jnp.argsort(keys).astype(jnp.int32)
+    start, stop = grid.runs(x, grid.first_of_keys(keys), radius)
     pos = start[:, :, None] + jnp.arange(capacity, dtype=jnp.int32)[None, None]
     cand = jnp.where(pos < stop[:, :, None], order[jnp.clip(pos, 0, n - 1)], n).reshape(n, -1)
     keep = (cand < n) & (_squared_distances(x, x, cand) < radius * radius)
