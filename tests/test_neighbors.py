@@ -76,6 +76,8 @@ def test_strips_backend_finds_every_pair_within_the_radius_and_no_other(models, 
 
 
 def test_strips_backend_flags_a_full_strip_or_a_full_row(models, strips):
+    from mpsjax.neighbors import _strip_counts, build_strip_table
+
     _, _, state = models
     search = strips.search
     n = state.position.shape[0]
@@ -87,7 +89,12 @@ def test_strips_backend_flags_a_full_strip_or_a_full_row(models, strips):
     column = state.position.at[fluid[:60], 0].set(0.05)  # 60 particles crowded into one column
     assert bool(search.rebuild(column, roomy).did_buffer_overflow)
     assert not bool(search.rebuild(state.position, roomy).did_buffer_overflow)
-    assert int(jnp.max(jnp.sum(roomy.idx < n, axis=1))) <= roomy.idx.shape[1]
+    # the strip check alone: rows as wide as they can be, strips of exactly the longest run, then one short
+    x = state.position - jnp.asarray(search.origin)
+    radius = search.cutoff + search.skin
+    longest = _strip_counts(search.grid, x, radius)
+    assert not bool(build_strip_table(search.grid, x, radius, longest, n - 1)[1])
+    assert bool(build_strip_table(search.grid, x, radius, longest - 1, n - 1)[1])
 
 
 def test_table_is_kept_for_small_moves_and_rebuilt_for_large_ones(models):
