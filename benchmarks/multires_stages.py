@@ -9,7 +9,8 @@ x < 30 m, 75 % coarse), after `--warm` steps from rest. `--case dam_break`: the 
 `--warm-time` s first. Then the whole step and, each jitted alone on that state (median of `--repeat` calls,
 compile excluded), the predictor, the resolution changes (`multires.convert`), the border map update when it
 is kept and when it is rebuilt, one pair geometry, the prepare stage, the PPE solve and the corrector; the same
-for the all-fine model (CG). Prints and writes DIR/multires_stages.json.
+for the all-fine model (CG). `--set KEY=VALUE` overrides both setups (e.g. neighbors.backend=cells). Prints and
+writes DIR/multires_stages.json.
 """
 
 from __future__ import annotations
@@ -41,9 +42,9 @@ def _timed(fn, *args, repeat: int):
     return 1e3 * _timeit(fn, *args, repeat=repeat), out
 
 
-def tank_state(l0: float, fine_fraction: float | None, warm: int):
+def tank_state(l0: float, fine_fraction: float | None, warm: int, extra: list[str] = ()):
     """The still-water tank after `warm` steps from rest: model, state, table, params."""
-    model, state, params = build_model(_config(l0, fine_fraction, 1e-3))
+    model, state, params = build_model(_config(l0, fine_fraction, 1e-3, extra))
     nbrs = allocate_neighbors(model, state)
     step = jax.jit(make_step(model))
     for _ in range(warm):
@@ -51,9 +52,9 @@ def tank_state(l0: float, fine_fraction: float | None, warm: int):
     return model, state, nbrs, params
 
 
-def case_state(config: str, warm_time: float):
+def case_state(config: str, warm_time: float, extra: list[str] = ()):
     """A case file run to `warm_time` s (`simulate.run`): model, state, a fresh table, params."""
-    cfg = load_config(config, [f"time.end={warm_time}"])
+    cfg = load_config(config, [f"time.end={warm_time}", *extra])
     warm = run(cfg)
     return warm.model, warm.state, allocate_neighbors(warm.model, warm.state), make_params(cfg, warm.model.dtype)
 
@@ -88,17 +89,18 @@ def main() -> None:
     ap.add_argument("--warm-time", type=float, default=0.5, help="dam break: simulated seconds before the timing")
     ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for both setups")
     args = ap.parse_args()
     result = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(), "date": date.today().isoformat(),
-              "backend": jax.default_backend(), "case": args.case, "unit": "ms"}
+              "backend": jax.default_backend(), "case": args.case, "unit": "ms", "set": args.set}
     if args.case == "tank":
         l0 = result["l0_fine"] = _snap(args.l0)
-        setups = {"all_fine": lambda: tank_state(l0, None, args.warm),
-                  "coarse_75pct": lambda: tank_state(l0, 0.25, args.warm)}
+        setups = {"all_fine": lambda: tank_state(l0, None, args.warm, args.set),
+                  "coarse_75pct": lambda: tank_state(l0, 0.25, args.warm, args.set)}
     else:
         root = Path(__file__).resolve().parents[1] / "configs"
         result["warm_time"] = args.warm_time
-        setups = {name: (lambda f=f: case_state(str(root / f), args.warm_time)) for name, f in
+        setups = {name: (lambda f=f: case_state(str(root / f), args.warm_time, args.set)) for name, f in
                   (("all_fine", "dam_break_lobovsky.yaml"), ("multires", "dam_break_lobovsky_multires.yaml"))}
     for name, setup in setups.items():
         result[name] = stages(*setup(), args.repeat)

@@ -415,6 +415,9 @@ def _validate_multires(cfg: Config) -> None:
     if cfg.tank.on_escape != "stop":
         raise ConfigError("tank.on_escape: only 'stop' with multires.enabled (its spare slots are managed by the "
                           "resolution changes)")
+    if cfg.neighbors.backend not in ("strips", "cells"):
+        raise ConfigError(f"neighbors.backend: {cfg.neighbors.backend!r} cannot build the border map of "
+                          "multires.enabled; use strips or cells")
     lc = 2 * cfg.particle_spacing
     box = m.fine_region
     if not (isinstance(box, list) and len(box) == 4 and all(isinstance(v, (int, float)) for v in box)):

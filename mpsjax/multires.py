@@ -39,8 +39,10 @@ from mpsjax.kernel import lattice_constants
 from mpsjax.neighbors import (
     CellGrid,
     Pairs,
+    StripGrid,
     _cell_counts,
     _squared_distances,
+    _strip_counts,
     build_pairs,
     compact_rows,
     component_sum,
@@ -125,8 +127,8 @@ class BorderMapping:
     radius_coarse: float
     band_fine: float  # fine particles closer than this to the coarse side may be simplified
     band_coarse: float  # coarse particles closer than this to the fine box are reference particles
-    grid_fine: CellGrid
-    grid_coarse: CellGrid
+    grid_fine: StripGrid | CellGrid  # search grid of the fine rows (column strips by default)
+    grid_coarse: StripGrid | CellGrid
     capacity_multiplier: float
     cutoff: float  # largest operator radius (coarse), for callers that read it
     skin: float  # extra radius of the fine rows, m (coarse rows: twice); the map is kept while moves < skin/2
@@ -136,9 +138,13 @@ class BorderMapping:
     @classmethod
     def create(cls, lower: np.ndarray, upper: np.ndarray, lo: np.ndarray, hi: np.ndarray, l_fine: float,
                n_fine: int, n_particles: int, re_max: float, skin: float,
-               capacity_multiplier: float, keep: bool = True, re_near: float | None = None) -> BorderMapping:
+               capacity_multiplier: float, keep: bool = True, re_near: float | None = None,
+               backend: str = "strips") -> BorderMapping:
         """`re_max`, `skin` and `re_near` (radius of the near table, None for none) in fine spacings; the coarse
-        rows use twice each."""
+        rows use twice each. `backend`: "strips" (column strips) or "cells" (3^d cells), as `neighbors.backend`."""
+        if backend not in ("strips", "cells"):
+            raise ValueError(f"neighbors.backend: {backend!r} is not available with multires; use strips or cells")
+        grid = StripGrid if backend == "strips" else CellGrid
         rf = (re_max + skin) * l_fine
         rc = 2 * rf
         margin = rc
@@ -147,8 +153,8 @@ class BorderMapping:
         lc = 2 * l_fine
         return cls(origin=origin, box=box, lo=np.asarray(lo, np.float64), hi=np.asarray(hi, np.float64),
                    l_fine=l_fine, n_fine=n_fine, n_particles=n_particles, radius_fine=rf, radius_coarse=rc,
-                   band_fine=rc + lc, band_coarse=rf + lc, grid_fine=CellGrid.over(box, rf),
-                   grid_coarse=CellGrid.over(box, rc), capacity_multiplier=capacity_multiplier,
+                   band_fine=rc + lc, band_coarse=rf + lc, grid_fine=grid.over(box, rf),
+                   grid_coarse=grid.over(box, rc), capacity_multiplier=capacity_multiplier,
                    cutoff=re_max * 2 * l_fine, skin=skin * l_fine, keep=keep,
                    radius_near=None if re_near is None or re_near >= re_max else (re_near + skin) * l_fine)
 
@@ -348,8 +354,11 @@ class BorderMapping:
         act = np.ones(len(x), bool) if active is None else np.asarray(active)
         xn = np.asarray(x)
         seen_by_coarse = np.asarray((jnp.arange(len(xn)) >= self.n_fine) | jax.jit(self.simplify)(x, jnp.asarray(act)))
-        cell_f = int(np.ceil(_cell_counts(self.grid_fine, xn[act]) * mult)) + extra
-        cell_c = int(np.ceil(_cell_counts(self.grid_coarse, xn[seen_by_coarse & act]) * mult)) + extra
+        fine = np.arange(len(xn)) < self.n_fine
+        cell_f = int(np.ceil(self._densest(self.grid_fine, xn[act], xn[fine & act], self.radius_fine,
+                                           self.l_fine) * mult)) + extra
+        cell_c = int(np.ceil(self._densest(self.grid_coarse, xn[seen_by_coarse & act], xn[~fine & act],
+                                           self.radius_coarse, 2 * self.l_fine) * mult)) + extra
         phys = np.asarray(position)
         out = np.sqrt(np.sum(np.maximum(np.maximum(self.lo - phys, phys - self.hi), 0.0) ** 2, axis=1))
         lc = 2 * self.l_fine  # coarse lattice sites of the search region in the band: fluid may fill any of them
@@ -361,8 +370,9 @@ class BorderMapping:
                      int(np.sum((d_site > 0) & (d_site < self.band_coarse))))
         band = max(8, int(np.ceil(n_band * mult)) + extra)
         fict = 4 * band
-        probe_caps = (cell_f, cell_c, cell_f * 9, cell_c * 9, band, fict, fict, self.n_fine,
-                      0 if self.radius_near is None else max(cell_f, cell_c) * 9)
+        runs = len(self.grid_fine.shifts)  # cells or strips a row reads
+        probe_caps = (cell_f, cell_c, cell_f * runs, cell_c * runs, band, fict, fict, self.n_fine,
+                      0 if self.radius_near is None else max(cell_f, cell_c) * runs)
 
         def mapped(caps: tuple):  # jitted: op by op, the map runs hundreds of small programs (35 s at 1 545 slots)
             return jax.jit(lambda y, a, p: self._map(y, caps, a, p))(x, jnp.asarray(act), previous)
@@ -392,6 +402,21 @@ class BorderMapping:
                 min(max(1, nf), max(8, int(rows_cap * mult) + extra)), near_w)
         table, _ = mapped(caps)
         return table
+
+    @staticmethod
+    def _densest(grid: StripGrid | CellGrid, points: np.ndarray, queries: np.ndarray, radius: float,
+                 spacing: float) -> int:
+        """Particles of the densest cell, or of the longest strip a query reads, at the allocate (host side).
+
+        A strip is given at least what a lattice of `spacing` with one more column of particles puts in it, as the
+        fine box may start dry: a strip is under two spacings wide, so the disorder of a flow adds a column to some
+        strips, and near the border strays and fictitious particles overlap (22 in a strip of a 16-particle lattice
+        bound in the small dam break of `tests/test_multires.py`)."""
+        if isinstance(grid, CellGrid):
+            return _cell_counts(grid, points)
+        d = points.shape[1]
+        lattice = (np.floor(grid.side / spacing) + 2) ** (d - 1) * (np.floor((2 * radius + grid.height) / spacing) + 1)
+        return max(int(lattice), _strip_counts(grid, points, radius, queries) if len(queries) else 0)
 
     def update(self, position: jnp.ndarray, table: MappedTable, active: jnp.ndarray | None = None) -> MappedTable:
         """The map at `position`, keeping the capacities: `table` itself while every particle moved less than

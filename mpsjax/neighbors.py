@@ -174,9 +174,15 @@ class StripGrid:
         return cls(columns=columns, side=side, slices=max(1, int(np.ceil(box[-1] / height))), height=height,
                    shifts=shifts.reshape(len(shifts), len(columns)))
 
-    def keys(self, x: jnp.ndarray) -> jnp.ndarray:
-        """(N,) sort key of every position: its flat column, then its slice (both clipped into the grid)."""
-        return self._column(self._coords(x)) * self.slices + self._slice(x[:, -1])
+    def keys(self, x: jnp.ndarray, eligible: jnp.ndarray | None = None) -> jnp.ndarray:
+        """(N,) sort key of every position: its flat column, then its slice (both clipped into the grid); points
+        outside `eligible` get the key after the last, so they sort to the end and lie in no run."""
+        keys = self._column(self._coords(x)) * self.slices + self._slice(x[:, -1])
+        return keys if eligible is None else jnp.where(eligible, keys, self.n_keys)
+
+    @property
+    def n_keys(self) -> int:
+        return math.prod(self.columns) * self.slices
 
     def runs(self, queries: jnp.ndarray, first: jnp.ndarray, radius: float):
         """(Q, S) start and stop, into the sorted order, of the run of every column around each query; `first`
@@ -191,7 +197,7 @@ class StripGrid:
 
     def first_of_keys(self, keys: jnp.ndarray) -> jnp.ndarray:
         """Sorted position of the first particle of every key, and the particle count at the end."""
-        count = jnp.zeros(math.prod(self.columns) * self.slices, jnp.int32).at[keys].add(1)
+        count = jnp.zeros(self.n_keys, jnp.int32).at[keys].add(1, mode="drop")
         return jnp.concatenate([jnp.zeros(1, jnp.int32), jnp.cumsum(count, dtype=jnp.int32)])
 
     def _coords(self, x):
@@ -205,11 +211,12 @@ class StripGrid:
         return jnp.clip(jnp.floor(y / self.height).astype(jnp.int32), 0, self.slices - 1)
 
 
-def _strip_counts(grid: StripGrid, x: np.ndarray, radius: float) -> int:
-    """Largest run of one column around any particle: the strip capacity a table at x needs."""
+def _strip_counts(grid: StripGrid, x: np.ndarray, radius: float, queries: np.ndarray | None = None) -> int:
+    """Largest run of one column around any query (default: every point): the strip capacity a table needs."""
     x = jnp.asarray(x)
-    start, stop = grid.runs(x, grid.first_of_keys(grid.keys(x)), radius)
-    return int(jnp.max(stop - start))
+    q = x if queries is None else jnp.asarray(queries)
+    start, stop = grid.runs(q, grid.first_of_keys(grid.keys(x)), radius)
+    return int(jnp.max(stop - start, initial=0))
 
 
 def build_strip_table(grid: StripGrid, x: jnp.ndarray, radius: float, capacity: int, width: int):
@@ -219,15 +226,29 @@ def build_strip_table(grid: StripGrid, x: jnp.ndarray, radius: float, capacity: 
     around it, keeps the candidates closer than `radius` and packs them in order into `width` slots
     (`compact_rows`). Overflow: a run longer than `capacity` or a row with more than `width` pairs.
     """
-    n = x.shape[0]
-    keys = grid.keys(x)
+    return build_strip_pairs(grid, x, x, radius, capacity, width, self_index=jnp.arange(x.shape[0], dtype=jnp.int32))
+
+
+def build_strip_pairs(grid: StripGrid, queries: jnp.ndarray, points: jnp.ndarray, radius: float, capacity: int,
+                      width: int, eligible: jnp.ndarray | None = None, self_index: jnp.ndarray | None = None,
+                      query_mask: jnp.ndarray | None = None):
+    """Rows of `points` indices within `radius` of each query from column strips (the general form of
+    `build_strip_table`, as `build_pairs` is of the cell table), jittable; arguments as for `build_pairs`.
+
+    Points outside `eligible` are sorted after every run, so they are never read; the run-length overflow only
+    counts the runs of queries inside `query_mask`, whose rows stay empty otherwise. Rows are padded with M."""
+    n, m = queries.shape[0], points.shape[0]
+    keys = grid.keys(points, eligible)
     order = jnp.argsort(keys).astype(jnp.int32)
-    start, stop = grid.runs(x, grid.first_of_keys(keys), radius)
+    start, stop = grid.runs(queries, grid.first_of_keys(keys), radius)
+    if query_mask is not None:
+        stop = jnp.where(query_mask[:, None], stop, start)
     pos = start[:, :, None] + jnp.arange(capacity, dtype=jnp.int32)[None, None]
-    cand = jnp.where(pos < stop[:, :, None], order[jnp.clip(pos, 0, n - 1)], n).reshape(n, -1)
-    keep = (cand < n) & (_squared_distances(x, x, cand) < radius * radius)
-    keep = keep & (cand != jnp.arange(n, dtype=jnp.int32)[:, None])
-    (idx,), total = compact_rows(keep, width, cand, fill=(n,))
+    cand = jnp.where(pos < stop[:, :, None], order[jnp.clip(pos, 0, m - 1)], m).reshape(n, -1)
+    keep = (cand < m) & (_squared_distances(queries, points, cand) < radius * radius)
+    if self_index is not None:
+        keep = keep & (cand != self_index[:, None])
+    (idx,), total = compact_rows(keep, width, cand, fill=(m,))
     return idx, (total > width) | (jnp.max(stop - start) > capacity)
 
 
@@ -271,15 +292,19 @@ def build_table(grid: CellGrid | StripGrid, x: jnp.ndarray, radius: float, cell_
     return build_pairs(grid, x, x, radius, cell_capacity, width, self_index=jnp.arange(n, dtype=jnp.int32))
 
 
-def build_pairs(grid: CellGrid, queries: jnp.ndarray, points: jnp.ndarray, radius: float | jnp.ndarray,
+def build_pairs(grid: CellGrid | StripGrid, queries: jnp.ndarray, points: jnp.ndarray, radius: float | jnp.ndarray,
                 cell_capacity: int, width: int, eligible: jnp.ndarray | None = None,
                 self_index: jnp.ndarray | None = None, query_mask: jnp.ndarray | None = None):
     """Rows of `points` indices within `radius` of each query (the general form of `build_table`), jittable.
 
     `eligible` (M,) bool leaves points out (they are not even binned, so they cannot fill a cell); `self_index`
     (Q,) is the point index of each query, excluded from its own row; rows of queries outside `query_mask` stay
-    empty. Rows are padded with M = len(points).
+    empty. Rows are padded with M = len(points). A `StripGrid` reads column strips (`build_strip_pairs`, a
+    scalar radius); `cell_capacity` is then the slots of each strip.
     """
+    if isinstance(grid, StripGrid):
+        return build_strip_pairs(grid, queries, points, radius, cell_capacity, width, eligible, self_index,
+                                 query_mask)
     n, d = queries.shape
     m = points.shape[0]
     n_cells = int(np.prod(grid.shape))

@@ -198,6 +198,36 @@ def test_the_map_is_kept_while_particles_move_less_than_half_the_skin_and_rebuil
                                atol=1e-12)
 
 
+def test_strip_and_cell_border_maps_give_every_row_the_same_neighbours_and_fictitious_particles():
+    pos, nf = two_resolution_block(0.4, 0.3, 0.2, L0, perturb=0.1, seed=3)
+    active = np.ones(len(pos), bool)
+    active[[5, nf + 7]] = False  # a fine and a coarse slot out of use: in no row, and their own rows empty
+    x = jnp.asarray(pos)
+
+    def rows(backend):
+        mapping = BorderMapping.create(pos.min(0) - L0, pos.max(0) + L0, lo=np.array([-np.inf, -np.inf]),
+                                       hi=np.array([0.2, np.inf]), l_fine=L0, n_fine=nf, n_particles=len(pos),
+                                       re_max=3.1, skin=0.6, capacity_multiplier=1.3, backend=backend)
+        table = mapping.allocate(x, active=jnp.asarray(active))
+        assert not bool(table.did_buffer_overflow)
+        parents = np.asarray(table.parents)[np.asarray(table.fictitious)]
+        points = np.concatenate([pos, 0.5 * (pos[parents[:, 0]] + pos[parents[:, 1]])])
+        idx = np.asarray(table.idx)
+        keys = np.round(points / (1e-6 * L0)).astype(np.int64)
+        return [sorted(map(tuple, keys[r[r < len(points)]])) for r in idx], idx
+
+    strips, idx_s = rows("strips")
+    cells, _ = rows("cells")
+    assert strips == cells
+    assert not strips[5] and not strips[nf + 7]
+    assert not np.any(np.isin(idx_s, [5, nf + 7]))
+    assert sum(len(r) for r in strips[:nf]) > 20 * nf and sum(len(r) for r in strips[nf:]) > 20 * (len(pos) - nf)
+    with pytest.raises(ValueError, match="neighbors.backend"):
+        BorderMapping.create(pos.min(0), pos.max(0), lo=np.array([-np.inf, -np.inf]), hi=np.array([0.2, np.inf]),
+                             l_fine=L0, n_fine=nf, n_particles=len(pos), re_max=3.1, skin=0.6,
+                             capacity_multiplier=1.3, backend="jax-md")
+
+
 def test_border_matrix_splits_fictitious_entries_between_parents_and_gmres_solves_it_like_a_dense_solve():
     bvp = _load("multires_bvp")
     model, state, _ = bvp.case(0.1, True, "jacobi")
@@ -264,6 +294,12 @@ def test_bad_fine_region_is_refused_before_any_compute(region, message):
         load_config(ROOT / "configs" / "hydrostatic_multires.yaml",
                     [f"multires.fine_region={region}"])
     assert message in str(err.value)
+
+
+def test_a_neighbour_backend_that_cannot_build_the_border_map_is_refused_before_any_compute():
+    with pytest.raises(ConfigError, match="neighbors.backend: 'jax-md'.*strips or cells"):
+        load_config(ROOT / "configs" / "hydrostatic_multires.yaml", ["neighbors.backend=jax-md"])
+    assert load_config(ROOT / "configs" / "hydrostatic_multires.yaml", ["neighbors.backend=cells"]).multires.enabled
 
 
 def _mass_momentum(x, u, active, nf):
