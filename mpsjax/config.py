@@ -126,7 +126,7 @@ class NeighborConfig:
     capacity_multiplier: float = _spec(1.3, lo=1.0, hi=4.0, doc="slots per row relative to the densest row")
     backend: str = _spec("strips", choices=("strips", "cells", "jax-md"),
                          doc="table builder: mpsjax's column strips or sorted cell list, or jax-md's "
-                             "partition.neighbor_list")
+                             "partition.neighbor_list (multires: strips or cells build the border map)")
     near_table: bool = _spec(True, doc="strips / cells backends: a second table of the pairs within re_pnd / re_grad "
                                        "(+ skin), built with the first, for the short-range operators")
 

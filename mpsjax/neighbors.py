@@ -237,6 +237,8 @@ def build_strip_pairs(grid: StripGrid, queries: jnp.ndarray, points: jnp.ndarray
 
     Points outside `eligible` are sorted after every run, so they are never read; the run-length overflow only
     counts the runs of queries inside `query_mask`, whose rows stay empty otherwise. Rows are padded with M."""
+    if jnp.ndim(radius) != 0:
+        raise ValueError("build_strip_pairs: the strips need one radius for every query (a scalar)")
     n, m = queries.shape[0], points.shape[0]
     keys = grid.keys(points, eligible)
     order = jnp.argsort(keys).astype(jnp.int32)

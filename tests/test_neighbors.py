@@ -97,6 +97,30 @@ def test_strips_backend_flags_a_full_strip_or_a_full_row(models, strips):
     assert bool(build_strip_table(search.grid, x, radius, longest - 1, n - 1)[1])
 
 
+def test_strip_pairs_of_other_points_leave_out_ineligible_points_and_masked_queries(models, strips):
+    from mpsjax.neighbors import _strip_counts, build_strip_pairs
+
+    _, _, state = models
+    search = strips.search
+    x = np.asarray(state.position - jnp.asarray(search.origin))
+    rng = np.random.default_rng(5)
+    queries = x[rng.choice(len(x), 40, replace=False)] + rng.uniform(-0.004, 0.004, (40, 2))
+    eligible = rng.random(len(x)) < 0.7
+    mask = np.arange(40) % 3 != 0
+    radius = search.cutoff + search.skin
+    cap = _strip_counts(search.grid, x[eligible], radius, queries[mask])
+    idx, over = build_strip_pairs(search.grid, jnp.asarray(queries), jnp.asarray(x), radius, cap, len(x),
+                                  eligible=jnp.asarray(eligible), query_mask=jnp.asarray(mask))
+    assert not bool(over)
+    d = np.linalg.norm(queries[:, None] - x[None], axis=-1)
+    want = [set(np.nonzero((row < radius) & eligible)[0].tolist()) if mask[q] else set() for q, row in enumerate(d)]
+    assert _rows(idx, len(x)) == want and sum(map(len, want)) > 400
+    assert bool(build_strip_pairs(search.grid, jnp.asarray(queries), jnp.asarray(x), radius, cap - 1, len(x),
+                                  eligible=jnp.asarray(eligible), query_mask=jnp.asarray(mask))[1])
+    with pytest.raises(ValueError, match="scalar"):
+        build_strip_pairs(search.grid, jnp.asarray(queries), jnp.asarray(x), jnp.full(40, radius), cap, len(x))
+
+
 def test_table_is_kept_for_small_moves_and_rebuilt_for_large_ones(models):
     cells, _, state = models
     search = cells.search
