@@ -286,12 +286,9 @@ def build_table(grid: CellGrid | StripGrid, x: jnp.ndarray, radius: float, cell_
     Particles are sorted by cell; every particle reads the 3^d cells around its own (`cell_capacity` slots each),
     keeps the candidates closer than `radius`, and the kept ones are packed in order into `width` slots
     (`compact_rows`: a scatter at their running count). A `StripGrid` reads column strips instead
-    (`build_strip_table`; `cell_capacity` is then the slots of each strip).
+    (`build_strip_table`; `cell_capacity` is then the slots of each strip): `build_pairs` dispatches on the grid.
     """
-    if isinstance(grid, StripGrid):
-        return build_strip_table(grid, x, radius, cell_capacity, width)
-    n = x.shape[0]
-    return build_pairs(grid, x, x, radius, cell_capacity, width, self_index=jnp.arange(n, dtype=jnp.int32))
+    return build_pairs(grid, x, x, radius, cell_capacity, width, self_index=jnp.arange(x.shape[0], dtype=jnp.int32))
 
 
 def build_pairs(grid: CellGrid | StripGrid, queries: jnp.ndarray, points: jnp.ndarray, radius: float | jnp.ndarray,
