@@ -40,12 +40,11 @@ from mpsjax.neighbors import (
     CellGrid,
     Pairs,
     StripGrid,
-    _cell_counts,
     _squared_distances,
-    _strip_counts,
     build_pairs,
     compact_rows,
     component_sum,
+    densest_count,
     gather,
     moved_past_half_skin,
 )
@@ -412,11 +411,12 @@ class BorderMapping:
         fine box may start dry: a strip is under two spacings wide, so the disorder of a flow adds a column to some
         strips, and near the border strays and fictitious particles overlap (22 in a strip of a 16-particle lattice
         bound in the small dam break of `tests/test_multires.py`)."""
+        counted = densest_count(grid, points, radius, queries)
         if isinstance(grid, CellGrid):
-            return _cell_counts(grid, points)
+            return counted
         d = points.shape[1]
         lattice = (np.floor(grid.side / spacing) + 2) ** (d - 1) * (np.floor((2 * radius + grid.height) / spacing) + 1)
-        return max(int(lattice), _strip_counts(grid, points, radius, queries) if len(queries) else 0)
+        return max(int(lattice), counted)
 
     def update(self, position: jnp.ndarray, table: MappedTable, active: jnp.ndarray | None = None) -> MappedTable:
         """The map at `position`, keeping the capacities: `table` itself while every particle moved less than

@@ -280,6 +280,15 @@ def _cell_counts(grid: CellGrid, x: np.ndarray) -> int:
     return int(np.bincount(flat, minlength=int(np.prod(grid.shape))).max())
 
 
+def densest_count(grid: CellGrid | StripGrid, points: np.ndarray, radius: float,
+                  queries: np.ndarray | None = None) -> int:
+    """Particles of the densest cell, or of the longest strip a query (default: every point) reads: the per-cell
+    or per-strip capacity a table at `points` needs (host side)."""
+    if isinstance(grid, StripGrid):
+        return _strip_counts(grid, points, radius, queries)
+    return _cell_counts(grid, points)
+
+
 def build_table(grid: CellGrid | StripGrid, x: jnp.ndarray, radius: float, cell_capacity: int, width: int):
     """Neighbour rows within `radius` (self excluded) by a sorted cell list; returns (idx, overflow), jittable.
 
@@ -396,8 +405,7 @@ class NeighborSearch:
         if self.grid is None:
             return self.fn.allocate(x, extra_capacity=extra_capacity)
         radius = self.cutoff + self.skin
-        densest = (_strip_counts(self.grid, np.asarray(x), radius) if isinstance(self.grid, StripGrid)
-                   else _cell_counts(self.grid, np.asarray(x)))
+        densest = densest_count(self.grid, np.asarray(x), radius)
         cell_cap = max(1, int(np.ceil(densest * self.capacity_multiplier))
                        + max(0, extra_capacity))
 
