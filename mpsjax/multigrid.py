@@ -334,9 +334,11 @@ def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callab
             x = jnp.repeat(x, 2, axis=ax)
         return x[tuple(slice(0, f) for f in fine.shape)]
 
-    def smooth(apply, dinv, b, x):
+    def smooth(apply, dinv, b, x=None):
+        """`sweeps` damped-Jacobi sweeps; from x = None (zero) the first is omega D^-1 b, without a product of
+        zeros (XLA keeps K 0: a whole fine-level product per cycle)."""
         for _ in range(sweeps):
-            x = x + omega * dinv * (b - apply(x))
+            x = omega * dinv * b if x is None else x + omega * dinv * (b - apply(x))
         return x
 
     def coarse_solve(b):
@@ -352,13 +354,13 @@ def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callab
         def apply(x):
             return _stencil_apply(a, x, lv)
 
-        x = smooth(apply, dinv, b, jnp.zeros_like(b))
+        x = smooth(apply, dinv, b)
         rc = restrict_grid(b - apply(x), lv, levels[k + 1])
         x = x + prolong_grid(over * grid_cycle(k + 1, rc), lv, levels[k + 1])
         return smooth(apply, dinv, b, x)
 
     def cycle(r):
-        x = smooth(matvec, fine_dinv, r, jnp.zeros_like(r))
+        x = smooth(matvec, fine_dinv, r)
         rc = restrict_particles(r - matvec(x)).reshape(levels[0].shape)
         x = x + jnp.where(unknown, prolong_particles(over * grid_cycle(0, rc)), 0.0)
         x = smooth(matvec, fine_dinv, r, x)

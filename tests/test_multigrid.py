@@ -164,6 +164,27 @@ def test_coupled_cycle_is_the_product_cycle(cell):
     assert np.allclose(coupled, plain, rtol=0, atol=1e-12 * np.abs(plain).max())
 
 
+@pytest.mark.parametrize(("sweeps", "coupled", "products"), [(1, False, 2), (2, False, 4), (1, True, 1), (2, True, 3)])
+def test_cycle_makes_no_fine_product_of_zeros(sweeps, coupled, products):
+    """The first sweep from x = 0 is omega D^-1 r: a cycle of s sweeps costs 2s fine products (2s - 1 coupled),
+    not one more for K 0, which XLA does not fold away."""
+    model, pos, k = _system(dict(TANK, particle_spacing=0.02), perturb=0.2)
+    lay = multigrid.make_layout(model.search.origin, model.search.box, model.l0, model.c_lap.re, coarsest=8,
+                                sweeps=sweeps)
+    hier = multigrid.build(lay, pos, k.idx, k.offdiag, k.diag, k.unknown)
+    cpl = multigrid.coupling(lay, hier, k.idx, k.offdiag, k.diag, k.unknown) if coupled else None
+    calls = []
+
+    def counted(x):
+        calls.append(1)
+        return k.matvec(x)
+
+    r = jax.random.normal(jax.random.PRNGKey(5), k.diag.shape)
+    z = multigrid.make_preconditioner(lay, hier, counted, k.diag, k.unknown, cpl)(r)
+    assert len(calls) == products
+    assert bool(jnp.all(jnp.isfinite(z)))
+
+
 def test_coupling_to_an_aged_hierarchy_forces_a_rebuild():
     """Particles moved far since the build: pairs reach past the stencil, so the coupling is not exact and
     `refreshed` rebuilds the hierarchy although it is young; a young hierarchy that fits is kept."""
