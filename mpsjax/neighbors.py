@@ -254,18 +254,34 @@ def build_strip_pairs(grid: StripGrid, queries: jnp.ndarray, points: jnp.ndarray
     return idx, (total > width) | (jnp.max(stop - start) > capacity)
 
 
+def row_counts(keep: jnp.ndarray, block: int = 8) -> jnp.ndarray:
+    """Running count of True along each row of an (N, M) mask, int32, by two small matrix products.
+
+    XLA's CPU cumsum over a row is a reduce-window of the whole row (O(M^2) adds per row: 120 candidates are a
+    large part of a table build); here the running count inside blocks of `block` entries is one product with a
+    (block, block) triangle of ones and the blocks' offsets one with an (M/block)^2 one, exact in float32 for
+    M < 2^24."""
+    n, m = keep.shape
+    nb = -(-m // block)
+    k = jnp.pad(keep, ((0, 0), (0, nb * block - m))).astype(jnp.float32).reshape(n, nb, block)
+    exact = jax.lax.Precision.HIGHEST  # no reduced-precision products (TF32 on a GPU)
+    inner = jnp.einsum("nij,jk->nik", k, jnp.triu(jnp.ones((block, block), jnp.float32)), precision=exact)
+    offset = jnp.dot(inner[:, :, -1], jnp.triu(jnp.ones((nb, nb), jnp.float32), 1), precision=exact)
+    return (inner + offset[:, :, None]).reshape(n, nb * block)[:, :m].astype(jnp.int32)
+
+
 def compact_rows(keep: jnp.ndarray, width: int, *arrays: jnp.ndarray, fill=None):
     """Pack the kept entries of every row of (N, M) arrays, in order, into `width` slots (jittable).
 
     Returns (packed arrays, largest kept count); rows with more than `width` kept entries lose the rest, so the
-    caller flags overflow when the count exceeds `width`. The running count of kept entries gives each kept
-    entry its slot, and one scatter per array writes it there (entries past `width` and the dropped ones fall
+    caller flags overflow when the count exceeds `width`. The running count of kept entries (`row_counts`) gives
+    each kept entry its slot, and one scatter per array writes it there (entries past `width` and the dropped ones fall
     outside and are discarded). On the CPU this beats the binary search over the running count that it replaced
     (a gather per halving): the 5 mm dam break's cell table 26.8 -> 16.4 ms, its near rows 8.0 -> 4.6 ms
     (`benchmarks/stage_breakdown.py`).
     """
     n, m = keep.shape
-    count = jnp.cumsum(keep, axis=1, dtype=jnp.int32)
+    count = row_counts(keep)
     col = jnp.where(keep, count - 1, width)  # column `width` is outside the packed rows: dropped
     rows = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], (n, m))
     fill = (0,) * len(arrays) if fill is None else fill

@@ -172,6 +172,16 @@ def test_compact_rows_packs_kept_entries_in_order_and_reports_the_largest_count(
 
 
 
+@pytest.mark.parametrize(("m", "block"), [(1, 8), (7, 8), (8, 8), (23, 8), (120, 8), (121, 8), (300, 16)])
+def test_row_counts_are_the_running_count_of_every_row(m, block):
+    """The blocked-product running count equals numpy's cumsum, for widths on and off the block size, under jit."""
+    from mpsjax.neighbors import row_counts
+
+    keep = np.random.default_rng(m).random((37, m)) < 0.6
+    got = np.asarray(jax.jit(row_counts, static_argnums=1)(jnp.asarray(keep), block))
+    assert got.dtype == np.int32 and np.array_equal(got, np.cumsum(keep, axis=1))
+
+
 @pytest.mark.parametrize("amount", [0.0, 0.4])
 def test_near_table_holds_exactly_the_short_range_pairs_at_the_build(models, amount):
     """The near sub-table is the pairs closer than near_cutoff + skin at the build positions, in table order."""
