@@ -1,9 +1,10 @@
 """Before/after timing of a change, in one process: the step of the working tree against the same step with one
-module taken from a git revision (--rev, --module) or with config overrides (--after-set), interleaved, from the
-same flowing state.
+module taken from a git revision (--rev, --module), with one function replaced (--before-attr) or with config
+overrides (--after-set), interleaved, from the same flowing state.
 
     python benchmarks/ab_revision.py --rev HEAD --module multigrid --l0 0.005 --warm 0.3 --steps 80 --rounds 4
     python benchmarks/ab_revision.py --after-set multigrid.precision=float32 --l0 0.005
+    python benchmarks/ab_revision.py --before-attr neighbors.row_counts=table_build:_cumsum --l0 0.005
 
 The module at REV (`git show REV:mpsjax/MODULE.py`) is loaded under its own name and swapped into every mpsjax
 module that refers to it while variant "before" is traced; the module-level functions the step calls at trace
@@ -69,12 +70,37 @@ def swapped(module: str, replacement):
     return _Swap()
 
 
+def replaced(spec: str):
+    """Context: mpsjax.MODULE.NAME set to NAME of benchmarks/SCRIPT.py (spec 'MODULE.NAME=SCRIPT:NAME'), for the
+    functions that the step looks up in their module when it is traced."""
+    target, source = spec.split("=")
+    module, name = target.rsplit(".", 1)
+    script, attr = source.split(":")
+    mod = importlib.import_module(f"mpsjax.{module}")
+    spec_ = importlib.util.spec_from_file_location(f"bench_{script}", Path(__file__).parent / f"{script}.py")
+    bench = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(bench)
+    current = getattr(mod, name)
+
+    class _Replace:
+        def __enter__(self):
+            setattr(mod, name, getattr(bench, attr))
+
+        def __exit__(self, *exc):
+            setattr(mod, name, current)
+
+    return _Replace()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rev", default=None, help="git revision of the 'before' module")
     ap.add_argument("--module", default=None, help="module name inside mpsjax, e.g. multigrid")
     ap.add_argument("--after-set", action="append", default=[], metavar="KEY=VALUE",
                     help="config overrides of the 'after' variant only")
+    ap.add_argument("--before-attr", default=None, metavar="MODULE.NAME=SCRIPT:NAME",
+                    help="trace 'before' with mpsjax.MODULE.NAME replaced by NAME of benchmarks/SCRIPT.py, e.g. "
+                         "neighbors.row_counts=table_build:_cumsum")
     ap.add_argument("config", nargs="?", default=None, help="case (default: the Lobovsky dam break)")
     ap.add_argument("--l0", type=float, default=0.005)
     ap.add_argument("--warm", type=float, default=0.3, help="simulated seconds before the timing (s)")
@@ -83,8 +109,10 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    if (args.rev is None) != (args.module is None) or (args.rev is None and not args.after_set):
-        raise SystemExit("give --rev and --module (a module at a revision), or --after-set (a config variant)")
+    if (args.rev is None) != (args.module is None) or (args.rev is None and not args.after_set
+                                                        and args.before_attr is None):
+        raise SystemExit("give --rev and --module (a module at a revision), --after-set (a config variant) or "
+                         "--before-attr (a function replaced)")
     cfg = load_config(args.config, [f"particle_spacing={args.l0}", f"time.end={args.warm}", *args.set])
     warm = run(cfg)
     model, state = warm.model, warm.state
@@ -99,7 +127,7 @@ def main() -> None:
         nbrs_after = allocate_neighbors(model_after, state)  # its own table: a key may change the table's form
     after = jax.jit(make_chunk(model_after, args.steps)).lower(state, nbrs_after, params).compile()
     old = nullcontext() if args.rev is None else swapped(args.module, load_revision(args.rev, args.module))
-    with old:
+    with old, (nullcontext() if args.before_attr is None else replaced(args.before_attr)):
         before = jax.jit(make_chunk(model, args.steps)).lower(state, nbrs, params).compile()
     times: dict[str, list[float]] = {"before": [], "after": []}
     diff = {}
@@ -122,7 +150,7 @@ def main() -> None:
                     "ppe_iterations_after": float(np.mean(np.asarray(da.ppe_iterations)))}
     res = {"date": date.today().isoformat(), "machine": f"{platform.machine()} {platform.processor()}".strip(),
            "devices": jax.local_device_count(), "cores": os.cpu_count(),
-           "rev": args.rev, "module": args.module, "after_set": args.after_set,
+           "rev": args.rev, "module": args.module, "after_set": args.after_set, "before_attr": args.before_attr,
            "l0": args.l0,
            "n_particles": model.n_particles, "warm_s": args.warm, "steps": args.steps,
            "ms_per_step": {k: v for k, v in times.items()},
