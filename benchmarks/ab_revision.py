@@ -24,7 +24,7 @@ import platform
 import subprocess
 import sys
 import time
-from contextlib import nullcontext
+from contextlib import contextmanager, nullcontext
 from datetime import date
 from pathlib import Path
 
@@ -70,6 +70,7 @@ def swapped(module: str, replacement):
     return _Swap()
 
 
+@contextmanager
 def replaced(spec: str):
     """Context: mpsjax.MODULE.NAME set to NAME of benchmarks/SCRIPT.py (spec 'MODULE.NAME=SCRIPT:NAME'), for the
     functions that the step looks up in their module when it is traced."""
@@ -81,15 +82,11 @@ def replaced(spec: str):
     bench = importlib.util.module_from_spec(spec_)
     spec_.loader.exec_module(bench)
     current = getattr(mod, name)
-
-    class _Replace:
-        def __enter__(self):
-            setattr(mod, name, getattr(bench, attr))
-
-        def __exit__(self, *exc):
-            setattr(mod, name, current)
-
-    return _Replace()
+    setattr(mod, name, getattr(bench, attr))
+    try:
+        yield
+    finally:
+        setattr(mod, name, current)
 
 
 def main() -> None:
