@@ -159,6 +159,10 @@ def plot(result: dict, path: Path) -> None:
         b.set_xlabel("particles of the all-fine model")
         b.set_ylabel("wall time per step (s)")
         b.legend(fontsize=8)
+    else:  # a run of some setups only (--sizes ""): say so instead of an empty frame
+        b.set_axis_off()
+        b.text(0.5, 0.5, "no size sweep in this run\n(all fine against 75 % coarse needs both setups or --sizes)",
+               ha="center", va="center", fontsize=9, transform=b.transAxes)
     fig.savefig(path, dpi=130)
     plt.close(fig)
 
