@@ -11,12 +11,14 @@ module that refers to it while variant "before" is traced; the module-level func
 time then come from REV. Both variants run `--steps` steps from the state at `--warm` s (run with the working
 tree), alternating for `--rounds` rounds, compile excluded; prints ms per step of each, their ratio, and the
 largest pressure and position difference between the variants after the first round (0 when the change keeps
-the arithmetic). Writes DIR/ab_revision.json with --out.
+the arithmetic). A multigrid hierarchy kept in the state is replaced, for each variant, by an empty one of its
+own layout (rebuilt at the first step of every chunk). Writes DIR/ab_revision.json with --out.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 import os
@@ -32,6 +34,7 @@ import jax
 import numpy as np
 
 import mpsjax
+from mpsjax import multigrid
 from mpsjax.config import load_config
 from mpsjax.model import build_model, make_params
 from mpsjax.simulate import allocate_neighbors, run
@@ -122,10 +125,20 @@ def main() -> None:
         model_after = build_model(cfg_after)[0]
         assert model_after.n_particles == model.n_particles, "--after-set must keep the particle set"
         nbrs_after = allocate_neighbors(model_after, state)  # its own table: a key may change the table's form
-    after = jax.jit(make_chunk(model_after, args.steps)).lower(state, nbrs_after, params).compile()
-    old = nullcontext() if args.rev is None else swapped(args.module, load_revision(args.rev, args.module))
+    states = {"before": state, "after": state}
+    revision = None if args.rev is None else load_revision(args.rev, args.module)
+    if state.preconditioner is not None:
+        # each variant starts from an empty hierarchy of its own layout (rebuilt at its first step), so that a
+        # multigrid module that stores the hierarchy differently can be compared
+        n = model.n_particles
+        states["after"] = dataclasses.replace(state, preconditioner=multigrid.placeholder(model_after.multigrid, n,
+                                                                                          model.dtype))
+        mg = revision if args.module == "multigrid" else multigrid
+        states["before"] = dataclasses.replace(state, preconditioner=mg.placeholder(model.multigrid, n, model.dtype))
+    after = jax.jit(make_chunk(model_after, args.steps)).lower(states["after"], nbrs_after, params).compile()
+    old = nullcontext() if revision is None else swapped(args.module, revision)
     with old, (nullcontext() if args.before_attr is None else replaced(args.before_attr)):
-        before = jax.jit(make_chunk(model, args.steps)).lower(state, nbrs, params).compile()
+        before = jax.jit(make_chunk(model, args.steps)).lower(states["before"], nbrs, params).compile()
     times: dict[str, list[float]] = {"before": [], "after": []}
     diff = {}
     for r in range(args.rounds):
@@ -133,7 +146,7 @@ def main() -> None:
         order = (("before", before, nbrs), ("after", after, nbrs_after))
         for name, fn, nb in order if r % 2 == 0 else order[::-1]:
             t0 = time.perf_counter()
-            out = jax.block_until_ready(fn(state, nb, params))
+            out = jax.block_until_ready(fn(states[name], nb, params))
             times[name].append((time.perf_counter() - t0) / args.steps * 1e3)
             outs[name] = out
             if bool(np.any(np.asarray(out[2].overflow))):

@@ -91,13 +91,15 @@ def make_layout(origin: np.ndarray, box: np.ndarray, l0: float, re_lap: float, c
 
 
 def _stencil_apply(a: jnp.ndarray, x: jnp.ndarray, level: GridLevel) -> jnp.ndarray:
-    """y_c = sum_s a[c, s] x[c + o_s] on a grid (x of shape level.shape, zero outside)."""
+    """y_c = sum_s a[s, c] x[c + o_s] on a grid (x of shape level.shape, zero outside; `a` slot-major, (S,) +
+    level.shape, so each offset reads one contiguous array: slot-minor, XLA copied out a strided slice per offset
+    at every apply; README, Performance, change 29)."""
     r = level.radius
     xp = jnp.pad(x, r)
     y = jnp.zeros_like(x)
     for s, o in enumerate(level.offsets):
         sl = tuple(slice(r + oi, r + oi + n) for oi, n in zip(o, level.shape, strict=True))
-        y = y + a[..., s] * xp[sl]
+        y = y + a[s] * xp[sl]
     return y
 
 
@@ -132,14 +134,14 @@ class Hierarchy:
 
     cell: jnp.ndarray  # (N,) flat level-1 cell of each unknown particle, level-1 size for the others
     anchor: jnp.ndarray  # (N,) level-1 cell of every particle at the build, packed (`pack_cells`; `Coupling`)
-    stencils: tuple  # per grid level, shape + (S,)
+    stencils: tuple  # per grid level, (S,) + shape: slot-major (`_stencil_apply`)
     coarse_inverse: jnp.ndarray  # inverse of the coarsest level (dense, from its Cholesky factor)
     built: jnp.ndarray  # () int: the step it was built at (a hierarchy carried between steps ages)
 
 
 def placeholder(layout: MultigridLayout, n: int, dtype) -> Hierarchy:
     """An empty hierarchy of the right shapes for N particles, old enough to be rebuilt at the first step."""
-    stencils = tuple(jnp.zeros(lv.shape + (len(lv.offsets),), dtype) for lv in layout.levels)
+    stencils = tuple(jnp.zeros((len(lv.offsets),) + lv.shape, dtype) for lv in layout.levels)
     size = layout.levels[-1].size
     return Hierarchy(cell=jnp.full(n, layout.levels[0].size, jnp.int32), anchor=jnp.full(n, _UNKNOWN_NOT, jnp.int32),
                      stencils=stencils,
@@ -284,7 +286,8 @@ def build(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offd
     else:
         inverse = jnp.linalg.inv(dense)
     anchor = pack_cells(ci) | jnp.where(unknown, 0, _UNKNOWN_NOT).astype(jnp.int32)  # flag above the coordinates
-    return Hierarchy(cell=cell, anchor=anchor, stencils=tuple(stencils), coarse_inverse=inverse,
+    return Hierarchy(cell=cell, anchor=anchor, stencils=tuple(jnp.moveaxis(a, -1, 0) for a in stencils),
+                     coarse_inverse=inverse,
                      built=jnp.asarray(built, jnp.int32))
 
 
@@ -293,6 +296,12 @@ def fresh(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offd
     """A hierarchy built from K at `position` and, with `layout.coupled`, K's `Coupling` to it (else None)."""
     hier = build(layout, position, idx, offdiag, diag, unknown, built=built)
     return hier, (coupling(layout, hier, idx, offdiag, diag, unknown) if layout.coupled else None)
+
+
+def _materialized(x: jnp.ndarray) -> jnp.ndarray:
+    """x, computed into a buffer of its own: a scatter, which XLA's CPU fusion does not merge into a consumer."""
+    flat = x.ravel()
+    return jnp.zeros_like(flat).at[jnp.arange(flat.shape[0])].set(flat, unique_indices=True).reshape(x.shape)
 
 
 def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callable, diag: jnp.ndarray,
@@ -309,7 +318,7 @@ def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callab
     fine_dinv = jnp.where(unknown, 1.0 / diag, 0.0)
 
     def grid_dinv(a, lv):
-        c = a[..., len(lv.offsets) // 2]
+        c = a[len(lv.offsets) // 2]
         return jnp.where(c > 0, 1.0 / jnp.where(c > 0, c, 1.0), 0.0)
 
     dinvs = [grid_dinv(a, lv) for a, lv in zip(hier.stencils, levels, strict=True)]
@@ -357,7 +366,9 @@ def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callab
         x = smooth(apply, dinv, b)
         rc = restrict_grid(b - apply(x), lv, levels[k + 1])
         x = x + prolong_grid(over * grid_cycle(k + 1, rc), lv, levels[k + 1])
-        return smooth(apply, dinv, b, x)
+        # a barrier per level: else XLA fuses the prolongations and post-smoothings of every level into the one
+        # loop over the particles that consumes them, and recomputes each coarse value at every fine point
+        return _materialized(smooth(apply, dinv, b, x))
 
     def cycle(r):
         x = smooth(matvec, fine_dinv, r)

@@ -73,7 +73,7 @@ def test_first_level_is_the_galerkin_product():
     p = np.zeros((n, lv.size))
     p[np.arange(n)[unk], cell[unk]] = 1.0
     galerkin = p.T @ kd @ p
-    rebuilt, _ = _stencil_matrix(hier.stencils[0], lv)
+    rebuilt, _ = _stencil_matrix(jnp.moveaxis(hier.stencils[0], 0, -1), lv)
     assert np.allclose(rebuilt, galerkin, atol=1e-9 * np.abs(galerkin).max())
 
 
