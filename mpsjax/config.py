@@ -165,9 +165,6 @@ class MultigridConfig:
     coupled: bool = _spec(True, doc="residual after the coarse correction from K P in stencil form: one "
                                     "fine-level product fewer per V-cycle, the same cycle to rounding (single "
                                     "resolution; false: from a product)")
-    post_smoothing: bool = _spec(True, doc="sweeps after the coarse correction too (a symmetric cycle, as CG "
-                                 "needs); false (multiresolution GMRES only): none, so a coupled cycle ends knowing "
-                                 "K z and GMRES takes it instead of a product")
 
 
 @dataclass(frozen=True)
@@ -387,9 +384,6 @@ def _validate(cfg: Config) -> None:
     k = cfg.kernel
     if not (k.re_pnd <= k.re_lap and k.re_grad <= k.re_lap):
         raise ConfigError(f"kernel.re_lap: {k.re_lap} must be the largest radius (>= re_pnd, re_grad)")
-    if not cfg.multigrid.post_smoothing and not cfg.multires.enabled:
-        raise ConfigError("multigrid.post_smoothing: false needs multires.enabled (GMRES); the CG of a "
-                          "single-resolution model needs the symmetric cycle (true)")
     _validate_multires(cfg)
     names = set()
     for p in cfg.probes.pressure + cfg.probes.water_level:

@@ -144,10 +144,8 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
         m = cfg.multigrid
         mg = make_layout(search.origin, search.box, l0, c_lap.re * (2 if mr.enabled else 1), cell=m.cell,
                          coarsest=m.coarsest, omega=m.omega, sweeps=m.sweeps, symmetric=not mr.enabled,
-                         # multiresolution: coupled only without post-smoothing, where it spares GMRES its
-                         # product (a coupled V(1, 1) was not faster there: commit de4dc5b)
-                         coupled=m.coupled and (not mr.enabled or not m.post_smoothing),
-                         overcorrection=m.overcorrection, post_smoothing=m.post_smoothing)
+                         coupled=m.coupled and not mr.enabled,  # the border system has terms off the table
+                         overcorrection=m.overcorrection)
     model = Model(cfg=cfg, l0=l0, dim=dim, dtype=dtype, kind=kind, c_pnd=c_pnd, c_grad=c_grad, c_lap=c_lap,
                   source=make_source(cfg.pressure.source, cfg.pressure.pnd, cfg.pressure.compressibility_time),
                   is_surface=is_surface, search=search,

@@ -58,18 +58,16 @@ class MultigridLayout:
     symmetric: bool = True  # K symmetric (single resolution): coarsest inverse from Cholesky, else from LU
     coupled: bool = False  # residual after the coarse correction from K P in stencil form (`Coupling`)
     overcorrection: float = 1.5  # factor on every coarse correction (0 < a < 2 keeps the cycle SPD)
-    post_smoothing: bool = True  # sweeps after the coarse correction too (symmetric); False: V(s, 0), GMRES only
 
 
 def make_layout(origin: np.ndarray, box: np.ndarray, l0: float, re_lap: float, cell: float = 4.0,
                 coarsest: int = 10, omega: float = 0.8, sweeps: int = 1, symmetric: bool = True,
-                coupled: bool = False, overcorrection: float = 1.5, post_smoothing: bool = True) -> MultigridLayout:
+                coupled: bool = False, overcorrection: float = 1.5) -> MultigridLayout:
     """Grid levels over the box [origin, origin + box]: cells of side `cell` l0, then 2^d aggregation.
 
     `re_lap` is the longest reach of a matrix row; `symmetric=False` (multiresolution) inverts the coarsest
     level by LU, and the cycle is then a preconditioner for GMRES rather than CG. `coupled` asks the steps
-    for a `Coupling` with the hierarchy; `post_smoothing=False` drops the sweeps after the coarse correction on
-    the particle level (a V(s, 0) cycle, not symmetric: GMRES only)."""
+    for a `Coupling` with the hierarchy (K of the form diag - offdiag over the table only)."""
     h = cell * l0
     shape = tuple(int(math.ceil(b / h)) for b in np.asarray(box))
     coupled = coupled and max(shape) < 2 ** (_field_bits(len(shape)) - 1)  # packed cell codes (`pack_cells`)
@@ -89,7 +87,7 @@ def make_layout(origin: np.ndarray, box: np.ndarray, l0: float, re_lap: float, c
     coarse_map = (np.array(rows), np.array(cols), np.array(slots))
     return MultigridLayout(origin=np.asarray(origin, np.float64), h=h, levels=tuple(levels), omega=omega,
                            sweeps=sweeps, coarse_map=coarse_map, symmetric=symmetric, coupled=coupled,
-                           overcorrection=overcorrection, post_smoothing=post_smoothing)
+                           overcorrection=overcorrection)
 
 
 def _stencil_apply(a: jnp.ndarray, x: jnp.ndarray, level: GridLevel) -> jnp.ndarray:
@@ -307,21 +305,15 @@ def _materialized(x: jnp.ndarray) -> jnp.ndarray:
 
 
 def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callable, diag: jnp.ndarray,
-                        unknown: jnp.ndarray, coupled: Coupling | None = None, off_table: Callable | None = None,
-                        with_product: bool = False) -> Callable:
-    """The V-cycle z = M^-1 r (symmetric: Jacobi sweeps before and after, exact coarsest solve; without
-    `layout.post_smoothing`, none after the coarse correction on the particle level).
+                        unknown: jnp.ndarray, coupled: Coupling | None = None) -> Callable:
+    """The V-cycle z = M^-1 r (symmetric: Jacobi sweeps before and after, exact coarsest solve).
 
     With `coupled` (K U P of this K and `hier`) the cycle tracks K x: the first post-smoothing residual is
     r - K x - (K U P) e, so a cycle of s sweeps makes 2s - 1 fine-level products instead of 2s; the same
     operator to rounding where `coupled.exact` (`refreshed` rebuilds the hierarchy where it is not, and one built
-    at the positions of K is). No branch on it here: under vmap a branch would run both sides. `off_table`
-    (x -> the part of K x not over the table: the second parents of a multiresolution K) is added to K U P e, so
-    the tracked K x is the whole K's. `with_product`: the cycle returns (z, K z); a coupled V(s, 0) cycle knows
-    K z without a product (the last thing it adds to x is U P e), any other cycle makes one."""
+    at the positions of K is). No branch on it here: under vmap a branch would run both sides."""
     levels = layout.levels
     omega, sweeps, over = layout.omega, layout.sweeps, layout.overcorrection
-    post = layout.post_smoothing
     n_cells = levels[0].size
     fine_dinv = jnp.where(unknown, 1.0 / diag, 0.0)
 
@@ -382,34 +374,21 @@ def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callab
         x = smooth(matvec, fine_dinv, r)
         rc = restrict_particles(r - matvec(x)).reshape(levels[0].shape)
         x = x + jnp.where(unknown, prolong_particles(over * grid_cycle(0, rc)), 0.0)
-        if post:
-            x = smooth(matvec, fine_dinv, r, x)
+        x = smooth(matvec, fine_dinv, r, x)
         return jnp.where(unknown, x, r)  # identity rows stay the identity
 
     def coupled_cycle(r):
-        """(z, K z where known without a product, else None)."""
         x, kx = jnp.zeros_like(r), jnp.zeros_like(r)
         for _ in range(sweeps):
             x = x + omega * fine_dinv * (r - kx)
             kx = matvec(x)
         e = over * grid_cycle(0, restrict_particles(r - kx).reshape(levels[0].shape))
-        ue = jnp.where(unknown, prolong_particles(e), 0.0)
-        x = x + ue
+        x = x + jnp.where(unknown, prolong_particles(e), 0.0)
         kx = kx + apply_coupling(layout, coupled, e)
-        if off_table is not None:
-            kx = kx + off_table(ue)
-        if not post:  # x is zero off the unknowns, and K's columns there are zero but for the identity rows
-            return jnp.where(unknown, x, r), jnp.where(unknown, kx, r)
         for s in range(sweeps):
             x = x + omega * fine_dinv * (r - kx)
             if s < sweeps - 1:
                 kx = matvec(x)
-        return jnp.where(unknown, x, r), None
+        return jnp.where(unknown, x, r)
 
-    def with_kz(r):
-        z, kz = (cycle(r), None) if coupled is None else coupled_cycle(r)
-        return z, (matvec(z) if kz is None else kz)
-
-    if with_product:
-        return with_kz
-    return cycle if coupled is None else (lambda r: coupled_cycle(r)[0])
+    return cycle if coupled is None else coupled_cycle

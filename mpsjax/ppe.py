@@ -127,9 +127,9 @@ def solve(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: float, ma
     return p, _info(system, f, p, iters, tol)
 
 
-def _fgmres_cycle(precondition_product, x, r, beta, thresh, restart: int, limit):
+def _fgmres_cycle(matvec, precondition, x, r, beta, thresh, restart: int, limit):
     """One cycle of right-preconditioned (flexible) GMRES from x with residual r, |r| = beta > 0, at most
-    min(restart, limit) Arnoldi steps; `precondition_product` maps v to (z, K z), z = M v.
+    min(restart, limit) Arnoldi steps.
 
     Arnoldi on K M by classical Gram-Schmidt done twice, the Hessenberg matrix reduced by Givens rotations as it
     grows, so |g_{k+1}| is the residual of the k-th iterate; with right preconditioning that is the true
@@ -149,7 +149,8 @@ def _fgmres_cycle(precondition_product, x, r, beta, thresh, restart: int, limit)
 
     def body(c):
         k, _, basis, search, tri, rot, g = c
-        z, w = precondition_product(basis[k])
+        z = precondition(basis[k])
+        w = matvec(z)
         h = basis @ w  # rows past k are zero
         w = w - h @ basis
         h2 = basis @ w
@@ -179,25 +180,20 @@ def _fgmres_cycle(precondition_product, x, r, beta, thresh, restart: int, limit)
 
 
 def solve_fgmres(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: float, restart: int,
-                 maxiter: int, precondition: Callable | None = None, precondition_product: Callable | None = None):
+                 maxiter: int, precondition: Callable | None = None):
     """Solve the asymmetric K P = f by right-preconditioned restarted GMRES(restart): our own Arnoldi loop.
 
     Why not `jax.scipy.sparse.linalg.gmres` (`solve_gmres`): it preconditions from the left, so it can only stop
     on the preconditioned residual ||M (f - K P)||, and it does not say how many steps it took; here the
     residual estimate inside a cycle is the true one, so a solve stops at the first Arnoldi step that meets
     ||f - K P|| <= tol ||f|| (checked again on the true residual after each cycle), counts its steps and takes
-    at most `maxiter` of them, as PCG. `precondition_product` (v -> (M v, K M v), e.g. a coupled V(s, 0) cycle
-    that knows K z without a product) replaces the product after each preconditioning in the solve on K.
-    Wrapped in `custom_linear_solve`; the transposed solve runs the same on K^T (with products).
+    at most `maxiter` of them, as PCG.
+    Wrapped in `custom_linear_solve`; the transposed solve runs the same on K^T.
     """
     f, x0, precondition = _start(system, f, x0, precondition)
 
-    def cycles(mv, b, x_start, product=None):
+    def cycles(mv, b, x_start):
         thresh = tol * jnp.sqrt(jnp.vdot(b, b))
-        if product is None:
-            def product(v):
-                z = precondition(v)
-                return z, mv(z)
 
         def cond(c):
             _, _, res, steps = c
@@ -205,7 +201,7 @@ def solve_fgmres(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: fl
 
         def body(c):
             x, r, res, steps = c
-            x, k = _fgmres_cycle(product, x, r, res, thresh, restart, maxiter - steps)
+            x, k = _fgmres_cycle(mv, precondition, x, r, res, thresh, restart, maxiter - steps)
             r = b - mv(x)
             return x, r, jnp.sqrt(jnp.vdot(r, r)), steps + k
 
@@ -213,7 +209,7 @@ def solve_fgmres(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: fl
         x, *_, steps = jax.lax.while_loop(cond, body, (x_start, r0, jnp.sqrt(jnp.vdot(r0, r0)), jnp.asarray(0)))
         return x, steps
 
-    p, iters = jax.lax.custom_linear_solve(system.matvec, f, lambda mv, b: cycles(mv, b, x0, precondition_product),
+    p, iters = jax.lax.custom_linear_solve(system.matvec, f, lambda mv, b: cycles(mv, b, x0),
                                            lambda mv, b: cycles(mv, b, jnp.zeros_like(b)), has_aux=True)
     return p, _info(system, f, p, iters, tol)
 

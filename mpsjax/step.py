@@ -129,13 +129,10 @@ def make_pressure_solve(model: Model) -> Callable:
     from a constant copy of K at this call."""
     pc, layout = model.cfg.pressure, model.multigrid
     gmres = ppe.solve_fgmres if model.cfg.multires.gmres == "fgmres" else ppe.solve_gmres
-    # a coupled V(s, 0) cycle knows K z: our GMRES takes it instead of its own product
-    known_kz = (layout is not None and model.multires and gmres is ppe.solve_fgmres and layout.coupled
-                and not layout.post_smoothing)
 
     def pressure_solve(system: ppe.PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, position: jnp.ndarray,
                        hierarchy: multigrid.Hierarchy | None = None, coupling: multigrid.Coupling | None = None):
-        precondition = product = None
+        precondition = None
         if layout is not None:  # the preconditioner carries no derivative
             k = jax.lax.stop_gradient(system)
             if hierarchy is None:
@@ -144,15 +141,7 @@ def make_pressure_solve(model: Model) -> Callable:
             else:
                 hier = jax.lax.stop_gradient(hierarchy)
             coupling = None if coupling is None else jax.lax.stop_gradient(coupling)
-            off_table = getattr(k, "off_table", None)
-            precondition = multigrid.make_preconditioner(layout, hier, k.matvec, k.diag, k.unknown, coupling,
-                                                         off_table)
-            if known_kz:
-                product = multigrid.make_preconditioner(layout, hier, k.matvec, k.diag, k.unknown, coupling,
-                                                        off_table, with_product=True)
-        if known_kz:
-            return gmres(system, f, x0, pc.tolerance, model.cfg.multires.restart, pc.max_iterations, precondition,
-                         product)
+            precondition = multigrid.make_preconditioner(layout, hier, k.matvec, k.diag, k.unknown, coupling)
         if model.multires:
             return gmres(system, f, x0, pc.tolerance, model.cfg.multires.restart, pc.max_iterations, precondition)
         return ppe.solve(system, f, x0, pc.tolerance, pc.max_iterations, precondition)
