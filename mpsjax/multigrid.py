@@ -299,7 +299,8 @@ def fresh(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offd
 
 
 def _materialized(x: jnp.ndarray) -> jnp.ndarray:
-    """x, computed into a buffer of its own: a scatter, which XLA's CPU fusion does not merge into a consumer."""
+    """x, computed into a buffer of its own: a scatter, which XLA's CPU fusion does not merge into a consumer
+    (`jax.lax.optimization_barrier` measured no gain in its place: README, Performance, change 29)."""
     flat = x.ravel()
     return jnp.zeros_like(flat).at[jnp.arange(flat.shape[0])].set(flat, unique_indices=True).reshape(x.shape)
 
