@@ -83,15 +83,6 @@ def component_sum(a: jnp.ndarray) -> jnp.ndarray:
     return out
 
 
-def row_sum(a: jnp.ndarray) -> jnp.ndarray:
-    """Sum over the last (slot) axis as explicit adds of its columns (tried as change 32: the PPE product's row
-    reduce fed by a gather, as one loop of adds instead)."""
-    out = a[..., 0]
-    for k in range(1, a.shape[-1]):
-        out = out + a[..., k]
-    return out
-
-
 def gather_components(values: jnp.ndarray, idx: jnp.ndarray) -> jnp.ndarray:
     """(N, d) values -> (d, N, K) values[j, a] for every pair slot, one scalar gather per component (pad 0)."""
     return jnp.stack([gather(values[:, a], idx) for a in range(values.shape[1])])

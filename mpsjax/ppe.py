@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from mpsjax.neighbors import gather, row_sum
+from mpsjax.neighbors import gather
 
 
 @jax.tree_util.register_dataclass
@@ -32,7 +32,7 @@ class PoissonSystem:
     unknown: jnp.ndarray  # (N,) bool
 
     def matvec(self, x: jnp.ndarray) -> jnp.ndarray:
-        return self.diag * x - row_sum(self.offdiag * gather(x, self.idx))
+        return self.diag * x - jnp.sum(self.offdiag * gather(x, self.idx), axis=1)
 
 
 def assemble(idx: jnp.ndarray, w_lap: jnp.ndarray, coef: float, unknown: jnp.ndarray,
