@@ -7,12 +7,12 @@ overrides (--after-set), interleaved, from the same flowing state.
     python benchmarks/ab_revision.py --before-attr neighbors.row_counts=table_build:_cumsum --l0 0.005
 
 The module at REV (`git show REV:mpsjax/MODULE.py`) is loaded under its own name and swapped into every mpsjax
-module that refers to it while variant "before" is traced; the module-level functions the step calls at trace
-time then come from REV. Both variants run `--steps` steps from the state at `--warm` s (run with the working
-tree), alternating for `--rounds` rounds, compile excluded; prints ms per step of each, their ratio, and the
-largest pressure and position difference between the variants after the first round (0 when the change keeps
-the arithmetic). A multigrid hierarchy kept in the state is replaced, for each variant, by an empty one of its
-own layout (rebuilt at the first step of every chunk). Writes DIR/ab_revision.json with --out.
+module that refers to it, or to a function imported from it, while variant "before" is traced; the module-level
+functions the step calls at trace time then come from REV. Both variants run `--steps` steps from the state at
+`--warm` s (run with the working tree), alternating for `--rounds` rounds, compile excluded; prints ms per step of
+each, their ratio, and the largest pressure and position difference between the variants after the first round (0
+when the change keeps the arithmetic). A multigrid hierarchy kept in the state is replaced, for each variant, by
+an empty one of its own layout (rebuilt at the first step of every chunk). Writes DIR/ab_revision.json with --out.
 """
 
 from __future__ import annotations
@@ -54,21 +54,30 @@ def load_revision(rev: str, module: str):
 
 
 def swapped(module: str, replacement):
-    """Context: every loaded mpsjax module's attribute `module` (the imported module) set to `replacement`."""
+    """Context: every loaded mpsjax module's attribute `module` (the imported module) set to `replacement`, and
+    every name imported from it (`from mpsjax.MODULE import f`) set to the replacement's `f`."""
     current = sys.modules[f"mpsjax.{module}"]
 
     class _Swap:
         def __enter__(self):
-            self.patched = [m for name, m in sys.modules.items() if name.startswith("mpsjax.")
-                            and getattr(m, module, None) is current]
+            self.patched = []
+            for name, m in list(sys.modules.items()):
+                if not name.startswith("mpsjax.") or m is current:
+                    continue
+                for attr, value in list(vars(m).items()):
+                    if value is current:
+                        self.patched.append((m, attr, value, replacement))
+                    elif (getattr(value, "__module__", None) == current.__name__ and callable(value)
+                          and hasattr(replacement, attr)):
+                        self.patched.append((m, attr, value, getattr(replacement, attr)))
             if not self.patched:
-                raise SystemExit(f"no mpsjax module imports mpsjax.{module} as a module; nothing to swap")
-            for m in self.patched:
-                setattr(m, module, replacement)
+                raise SystemExit(f"no mpsjax module imports mpsjax.{module} or a name from it; nothing to swap")
+            for m, attr, _, new in self.patched:
+                setattr(m, attr, new)
 
         def __exit__(self, *exc):
-            for m in self.patched:
-                setattr(m, module, current)
+            for m, attr, old, _ in self.patched:
+                setattr(m, attr, old)
 
     return _Swap()
 

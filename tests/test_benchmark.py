@@ -27,3 +27,35 @@ def test_benchmark_writes_per_size_stage_times_and_the_limit_line(tmp_path):
         assert abs(r["limit_s"] - (r["neighbor_rebuild_s"] + 30 * r["matvec_s"])) < 1e-12
         assert r["particle_steps_per_s"] == r["n_particles"] / r["step_s"]
     assert "| N |" in (tmp_path / "benchmark.md").read_text()
+
+
+def _load_profile():
+    spec = importlib.util.spec_from_file_location("bench_profile", ROOT / "benchmarks" / "profile_step.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_step_profile_attributes_kernels_to_their_source_lines(tmp_path):
+    """The trace parser finds the kernels of a small jitted program and the lines of this file behind them."""
+    import jax
+    import jax.numpy as jnp
+
+    prof = _load_profile()
+
+    def step(x):
+        y = jnp.sort(jnp.sin(x))  # a sort is a kernel of its own: this line must show up
+        return jnp.cumsum(y[::-1]) * 3.0
+
+    f = jax.jit(step)
+    x = jnp.linspace(0.0, 1.0, 200_000)
+    jax.block_until_ready(f(x))
+    chains = prof.source_chains(f.lower(x).compile().as_text())
+    with jax.profiler.trace(str(tmp_path), create_perfetto_trace=True):
+        jax.block_until_ready(f(x))
+    total, count = prof.kernel_times(tmp_path)
+    here = [name for name in total if any(fn == "step" and file == "test_benchmark.py" for file, fn, _ in
+                                          chains.get(name, []))]
+    assert here and all(total[name] > 0 and count[name] >= 1 for name in here)
+    line = step.__code__.co_firstlineno + 1
+    assert any(name.startswith("sort") and chains[name][-1][1:] == ("step", line) for name in here)
