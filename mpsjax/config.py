@@ -95,9 +95,6 @@ class PressureConfig:
     max_iterations: int = _spec(1000, lo=1, doc="PCG iteration cap per step")
     max_failed_steps: int = _spec(5, lo=1, doc="stop after this many consecutive unconverged PPE solves")
     clamp_negative: bool = _spec(True, doc="set negative pressure to 0")
-    matrix_precision: str = _spec("float64", choices=("float64", "float32"),
-                                  doc="storage of K's off-diagonal entries; the products and sums stay in the "
-                                      "run's precision")
     preconditioner: str = _spec("multigrid", choices=("jacobi", "multigrid"),
                                 doc="PCG preconditioner: diagonal, or the cell-aggregation multigrid V-cycle")
     gradient: str = _spec("corrected", choices=("minimum", "corrected", "plain"),

@@ -640,13 +640,13 @@ class BorderSystem(PoissonSystem):
 
 
 def assemble(pairs: Pairs, w_lap: jnp.ndarray, coef: jnp.ndarray, unknown: jnp.ndarray, counts: jnp.ndarray,
-             shift: jnp.ndarray, fict_per_row: int, rows: jnp.ndarray, storage=None) -> BorderSystem:
+             shift: jnp.ndarray, fict_per_row: int, rows: jnp.ndarray) -> BorderSystem:
     """The asymmetric multiresolution K over the real unknowns (report Part 2, "Pressure calculation").
 
     A fictitious neighbour f of row i enters as  coef_i w_if (P_f - P_i)  with P_f = (P_a + P_b)/2, so its entry
     goes half to each parent's column: P_a's half in the slot of f, P_b's into the border block (the map's border
-    `rows`, `fict_per_row` entries each); `counts` marks the neighbours that enter the diagonal and
-    `storage` the type of the particle rows' entries, as in `ppe.assemble`.
+    `rows`, `fict_per_row` entries each); `counts` marks the neighbours that enter the diagonal, as in
+    `ppe.assemble`.
     """
     n = unknown.shape[0]
     idx = pairs.idx
@@ -656,7 +656,7 @@ def assemble(pairs: Pairs, w_lap: jnp.ndarray, coef: jnp.ndarray, unknown: jnp.n
     a_w = coef[:, None] * w_lap
     unk_p = jnp.concatenate([unknown, jnp.zeros(1, bool)])
     half = jnp.where(fict, 0.5, 1.0)
-    off_a = jnp.where(unknown[:, None] & unk_p[pa], half * a_w, 0.0).astype(storage or a_w.dtype)
+    off_a = jnp.where(unknown[:, None] & unk_p[pa], half * a_w, 0.0)
     r = jnp.minimum(rows, n - 1)
     used = (rows < n)[:, None]
     fict_r = fict[r] & used

@@ -32,20 +32,19 @@ class PoissonSystem:
     unknown: jnp.ndarray  # (N,) bool
 
     def matvec(self, x: jnp.ndarray) -> jnp.ndarray:
-        return self.diag * x - jnp.sum(self.offdiag.astype(x.dtype) * gather(x, self.idx), axis=1)
+        return self.diag * x - jnp.sum(self.offdiag * gather(x, self.idx), axis=1)
 
 
 def assemble(idx: jnp.ndarray, w_lap: jnp.ndarray, coef: float, unknown: jnp.ndarray,
-             counts: jnp.ndarray, shift: jnp.ndarray, storage=None) -> PoissonSystem:
+             counts: jnp.ndarray, shift: jnp.ndarray) -> PoissonSystem:
     """Build K from Laplacian weights `w_lap` (0 for dummy or absent neighbours), coef = 2d/(lambda0 n0).
 
     `counts` marks the neighbours that enter the diagonal (every non-dummy one, Dirichlet included); `shift`
-    is the compressibility term rho alpha/dt^2 added to the unknowns' diagonal. `storage` (a dtype, or None for
-    that of the weights) is the type the off-diagonal entries are kept in (`pressure.matrix_precision`).
+    is the compressibility term rho alpha/dt^2 added to the unknowns' diagonal.
     """
     unk_j = gather(unknown, idx, fill=False)
     a_w = coef * w_lap
-    offdiag = jnp.where(unknown[:, None] & unk_j, a_w, 0.0).astype(storage or a_w.dtype)
+    offdiag = jnp.where(unknown[:, None] & unk_j, a_w, 0.0)
     diag = jnp.where(unknown, jnp.sum(jnp.where(counts, a_w, 0.0), axis=1) + shift, 1.0)
     return PoissonSystem(idx=idx, offdiag=offdiag, diag=diag, unknown=unknown)
 

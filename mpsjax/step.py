@@ -115,12 +115,11 @@ def assemble_pressure(model: Model, rows: RowConstants, pairs, nbrs, unknown: jn
     carrier_j = pairs.neighbour_values(carrier, fill=False)
     w_l = pairs.weight(rows.re_lap)
     w_pp = jnp.where(carrier_j, w_l, 0.0)
-    storage = jnp.float32 if model.cfg.pressure.matrix_precision == "float32" else None
     if model.multires:
         system = multires.assemble(pairs, w_pp, rows.lap_coef, unknown, carrier_j, shift, nbrs.fict_per_row,
-                                   nbrs.border_rows, storage)
+                                   nbrs.border_rows)
     else:
-        system = ppe.assemble(pairs.idx, w_pp, rows.lap_coef, unknown, carrier_j, shift, storage)
+        system = ppe.assemble(pairs.idx, w_pp, rows.lap_coef, unknown, carrier_j, shift)
     return system, carrier_j, w_l
 
 
@@ -137,8 +136,8 @@ def make_pressure_solve(model: Model) -> Callable:
         if layout is not None:  # the preconditioner carries no derivative
             k = jax.lax.stop_gradient(system)
             if hierarchy is None:
-                hier, coupling = multigrid.fresh(layout, jax.lax.stop_gradient(position), k.idx,
-                                                 k.offdiag.astype(k.diag.dtype), k.diag, k.unknown)
+                hier, coupling = multigrid.fresh(layout, jax.lax.stop_gradient(position), k.idx, k.offdiag, k.diag,
+                                                 k.unknown)
             else:
                 hier = jax.lax.stop_gradient(hierarchy)
             coupling = None if coupling is None else jax.lax.stop_gradient(coupling)
@@ -223,8 +222,8 @@ def make_substages(model: Model) -> Stages:
         if hier is not None:  # the multigrid hierarchy kept between steps, rebuilt every `refresh` steps
             k = jax.lax.stop_gradient(system)
             hier, cpl = multigrid.refreshed(model.multigrid, hier, state.step, refresh,
-                                            jax.lax.stop_gradient(pred.r_star), k.idx,
-                                            k.offdiag.astype(k.diag.dtype), k.diag, k.unknown)
+                                            jax.lax.stop_gradient(pred.r_star), k.idx, k.offdiag, k.diag,
+                                            k.unknown)
         carrier_near = None if pn is ps else pn.neighbour_values(carrier, fill=False)
         return PressureProblem(system=system, rhs=f, pairs=ps, u_star=u_star, r_star=pred.r_star,
                                surface=surface, unknown=unknown, carrier_j=carrier_j, preconditioner=hier, coupling=cpl,

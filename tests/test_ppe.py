@@ -143,25 +143,3 @@ def test_fgmres_gradient_through_the_solve_matches_finite_differences(system):
     g = jax.grad(loss)(2.0)
     fd = (loss(2.0 + 1e-3) - loss(2.0 - 1e-3)) / 2e-3
     assert float(g) == pytest.approx(float(fd), rel=1e-6)
-
-
-def test_float32_matrix_storage_keeps_the_pressure_of_the_float64_matrix():
-    """`pressure.matrix_precision: float32` keeps K's off-diagonal entries in float32 (half the bytes the PPE
-    products read) and solves to the same pressure: K changes by float32 rounding, ~6e-8 of its entries."""
-    from mpsjax.step import make_substages
-
-    solved = {}
-    for storage in ("float64", "float32"):
-        model, state, params = build_model(load_config(TINY, [f"pressure.matrix_precision={storage}",
-                                                              "pressure.tolerance=1e-10"]))
-        st = make_substages(model)
-        nbrs = model.search.allocate(state.position)
-        pred = st.predict(state, nbrs, params)
-        prob = st.prepare(state, pred, model.search.allocate(pred.r_star), params)
-        assert prob.system.offdiag.dtype == jnp.dtype(storage) and prob.system.diag.dtype == jnp.float64
-        solved[storage] = st.solve(state, prob)
-    (p64, info64), (p32, info32) = solved.values()
-    rho_g_h = 997.0 * 9.81 * 0.2
-    assert bool(info64.converged) and bool(info32.converged)
-    assert float(jnp.max(p64)) > 0.8 * rho_g_h
-    assert float(jnp.max(jnp.abs(p32 - p64))) <= 1e-5 * rho_g_h
