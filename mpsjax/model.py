@@ -144,7 +144,7 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
         m = cfg.multigrid
         mg = make_layout(search.origin, search.box, l0, c_lap.re * (2 if mr.enabled else 1), cell=m.cell,
                          coarsest=m.coarsest, omega=m.omega, sweeps=m.sweeps, symmetric=not mr.enabled,
-                         coupled=m.coupled,  # the border system's terms off the table: `BorderSystem.off_table`
+                         coupled=m.coupled and not mr.enabled,  # the border system has terms off the table
                          overcorrection=m.overcorrection)
     model = Model(cfg=cfg, l0=l0, dim=dim, dtype=dtype, kind=kind, c_pnd=c_pnd, c_grad=c_grad, c_lap=c_lap,
                   source=make_source(cfg.pressure.source, cfg.pressure.pnd, cfg.pressure.compressibility_time),

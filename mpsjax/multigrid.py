@@ -306,16 +306,13 @@ def _materialized(x: jnp.ndarray) -> jnp.ndarray:
 
 
 def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callable, diag: jnp.ndarray,
-                        unknown: jnp.ndarray, coupled: Coupling | None = None,
-                        off_table: Callable | None = None) -> Callable:
+                        unknown: jnp.ndarray, coupled: Coupling | None = None) -> Callable:
     """The V-cycle z = M^-1 r (symmetric: Jacobi sweeps before and after, exact coarsest solve).
 
     With `coupled` (K U P of this K and `hier`) the cycle tracks K x: the first post-smoothing residual is
     r - K x - (K U P) e, so a cycle of s sweeps makes 2s - 1 fine-level products instead of 2s; the same
     operator to rounding where `coupled.exact` (`refreshed` rebuilds the hierarchy where it is not, and one built
-    at the positions of K is). No branch on it here: under vmap a branch would run both sides. `off_table`
-    (x -> the part of K x that is not over the neighbour table, e.g. the second parents of a multiresolution K)
-    is added to K U P e directly, so the coupled cycle tracks the whole K."""
+    at the positions of K is). No branch on it here: under vmap a branch would run both sides."""
     levels = layout.levels
     omega, sweeps, over = layout.omega, layout.sweeps, layout.overcorrection
     n_cells = levels[0].size
@@ -387,11 +384,8 @@ def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callab
             x = x + omega * fine_dinv * (r - kx)
             kx = matvec(x)
         e = over * grid_cycle(0, restrict_particles(r - kx).reshape(levels[0].shape))
-        ue = jnp.where(unknown, prolong_particles(e), 0.0)
-        x = x + ue
+        x = x + jnp.where(unknown, prolong_particles(e), 0.0)
         kx = kx + apply_coupling(layout, coupled, e)
-        if off_table is not None:
-            kx = kx + off_table(ue)
         for s in range(sweeps):
             x = x + omega * fine_dinv * (r - kx)
             if s < sweeps - 1:

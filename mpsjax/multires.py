@@ -634,13 +634,9 @@ class BorderSystem(PoissonSystem):
     cols: jnp.ndarray = None  # (R, F) second-parent columns (N where unused)
     vals: jnp.ndarray = None  # (R, F) their entries
 
-    def off_table(self, x: jnp.ndarray) -> jnp.ndarray:
-        """The part of K x through the second-parent block (not over the neighbour table)."""
-        extra = jnp.sum(self.vals * gather(x, self.cols), axis=1)
-        return -jnp.zeros_like(x).at[self.rows].add(extra, mode="drop")
-
     def matvec(self, x: jnp.ndarray) -> jnp.ndarray:
-        return super().matvec(x) + self.off_table(x)
+        extra = jnp.sum(self.vals * gather(x, self.cols), axis=1)
+        return super().matvec(x) - jnp.zeros_like(x).at[self.rows].add(extra, mode="drop")
 
 
 def assemble(pairs: Pairs, w_lap: jnp.ndarray, coef: jnp.ndarray, unknown: jnp.ndarray, counts: jnp.ndarray,

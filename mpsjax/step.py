@@ -141,8 +141,7 @@ def make_pressure_solve(model: Model) -> Callable:
             else:
                 hier = jax.lax.stop_gradient(hierarchy)
             coupling = None if coupling is None else jax.lax.stop_gradient(coupling)
-            precondition = multigrid.make_preconditioner(layout, hier, k.matvec, k.diag, k.unknown, coupling,
-                                                         getattr(k, "off_table", None))
+            precondition = multigrid.make_preconditioner(layout, hier, k.matvec, k.diag, k.unknown, coupling)
         if model.multires:
             return gmres(system, f, x0, pc.tolerance, model.cfg.multires.restart, pc.max_iterations, precondition)
         return ppe.solve(system, f, x0, pc.tolerance, pc.max_iterations, precondition)
