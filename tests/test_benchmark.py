@@ -7,8 +7,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("bench_run", ROOT / "benchmarks" / "run.py")
+def _load(script: str = "run"):
+    """benchmarks/SCRIPT.py as a module (the benchmarks are scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location(f"bench_{script}", ROOT / "benchmarks" / f"{script}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -29,19 +30,12 @@ def test_benchmark_writes_per_size_stage_times_and_the_limit_line(tmp_path):
     assert "| N |" in (tmp_path / "benchmark.md").read_text()
 
 
-def _load_profile():
-    spec = importlib.util.spec_from_file_location("bench_profile", ROOT / "benchmarks" / "profile_step.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_step_profile_attributes_kernels_to_their_source_lines(tmp_path):
     """The trace parser finds the kernels of a small jitted program and the lines of this file behind them."""
     import jax
     import jax.numpy as jnp
 
-    prof = _load_profile()
+    prof = _load("profile_step")
 
     def step(x):
         y = jnp.sort(jnp.sin(x))  # a sort is a kernel of its own: this line must show up
