@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib.util
+import inspect
 import json
 import os
 import platform
@@ -67,8 +68,8 @@ def swapped(module: str, replacement):
                 for attr, value in list(vars(m).items()):
                     if value is current:
                         self.patched.append((m, attr, value, replacement))
-                    elif (getattr(value, "__module__", None) == current.__name__ and callable(value)
-                          and hasattr(replacement, attr)):
+                    elif (inspect.isfunction(value) and value.__module__ == current.__name__
+                          and hasattr(replacement, attr)):  # functions only: classes stay those the model holds
                         self.patched.append((m, attr, value, getattr(replacement, attr)))
             if not self.patched:
                 raise SystemExit(f"no mpsjax module imports mpsjax.{module} or a name from it; nothing to swap")

@@ -92,7 +92,7 @@ _STAGES = {"predict": "predict", "update": "neighbour update", "prepare": "prepa
 
 _HELPERS = {"gather", "gather_components", "neighbour_components", "neighbour_values", "weight", "extend",
             "component_sum", "<listcomp>", "<genexpr>", "<dictcomp>", "_squared_distances", "near", "pairs",
-            "near_pairs", "where"}
+            "near_pairs"}
 
 
 def operation_of(chain: list[tuple[str, str, int]]) -> str:
