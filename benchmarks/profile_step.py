@@ -127,12 +127,13 @@ def main() -> None:
     model, state = warm.model, warm.state
     params = make_params(cfg, model.dtype)
     nbrs = allocate_neighbors(model, state)
-    chunk = jax.jit(make_chunk(model, args.steps))
-    state, nbrs, _ = jax.block_until_ready(chunk(state, nbrs, params))  # compile, and a first chunk
+    # compiled once, and run as compiled: its text carries the stack frames the kernels are attributed by
+    chunk = jax.jit(make_chunk(model, args.steps)).lower(state, nbrs, params).compile()
+    hlo = chunk.as_text()
+    state, nbrs, _ = jax.block_until_ready(chunk(state, nbrs, params))  # a first chunk
     t = time.perf_counter()
     state, nbrs, _ = jax.block_until_ready(chunk(state, nbrs, params))
     plain_ms = 1e3 * (time.perf_counter() - t) / args.steps
-    hlo = chunk.lower(state, nbrs, params).compile().as_text()
     with tempfile.TemporaryDirectory() as tmp:
         with jax.profiler.trace(tmp, create_perfetto_trace=True):
             t = time.perf_counter()
