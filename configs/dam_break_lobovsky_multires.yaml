@@ -30,6 +30,11 @@ multigrid:
   overcorrection: 1.0          # unscaled coarse corrections: 1.5 (the single-resolution default) took 8.8 instead of 8.0 GMRES steps here
 neighbors:
   skin: 0.6                    # l0; the single-resolution default is 0.45, the border-map results used 0.6
+shifting:
+  enabled: true                # particle shifting down the PND gradient (mpsjax.shifting)
+  region: border               # all | border: only within multires.border_band
+  coefficient: 0.2             # fraction of the PND gradient removed per time l0/c_s
+  limit: 0.05                  # largest shift per step, l0
 multires:
   enabled: true
   fine_region: [1.21, -.inf, .inf, .inf]   # fine where x > 1.21 m (a half-plane), coarse elsewhere
@@ -39,6 +44,8 @@ multires:
   gmres: fgmres                # fgmres: right-preconditioned, stops at the step that meets the tolerance | jax: jax.scipy.sparse.linalg.gmres cycles
   keep_map: true               # keep the border map while particles moved < skin/2 (false: rebuild every step)
   blend: 1.0                   # a map rebuild's PND jump enters the source over blend x 2 l0/c_s (0: at once)
+  border_pnd: 0.0              # factor on the PND term of the source within border_band (1: as elsewhere; 0: the map's PND is not corrected)
+  border_band: 3.0             # half-width of the border band, coarse spacings (fades out over one more)
 probes:
   pressure:                    # Lobovsky's sensors on the far wall x = 1.61 m; P1 has experimental data
     - {name: P1, position: [1.61, 0.003], reference: lobovsky2014_H300_sensor1.csv}

@@ -121,6 +121,17 @@ class CollisionConfig:
 
 
 @dataclass(frozen=True)
+class ShiftingConfig:
+    enabled: bool = _spec(False, doc="particle shifting after each corrector: fluid particles with no free-surface "
+                                     "neighbour move down their PND gradient, dr = -A c_s dt l0 grad n / n0")
+    coefficient: float = _spec(0.2, lo=0.0, hi=10.0, lo_open=True,
+                               doc="A: the fraction of the PND gradient removed per time l0/c_s")
+    limit: float = _spec(0.05, lo=0.0, hi=0.5, lo_open=True, doc="largest shift in one step, in l0")
+    region: str = _spec("all", choices=("all", "border"),
+                        doc="where: every fluid particle, or (multires) only within multires.border_band")
+
+
+@dataclass(frozen=True)
 class NeighborConfig:
     skin: float = _spec(0.45, lo=0.0, hi=3.0, doc="extra search radius in l0 (list reused until moves > skin/2)")
     capacity_multiplier: float = _spec(1.3, lo=1.0, hi=4.0, doc="slots per row relative to the densest row")
@@ -140,6 +151,11 @@ class MultiresConfig:
                                                     "border, as a fraction of all fluid expressed in it")
     max_conversions: int = _spec(64, lo=1, hi=100000, doc="resolution changes of each kind per step at most "
                                                            "(the rest wait a step)")
+    border_pnd: float = _spec(0.0, lo=0.0, hi=1.0, doc="factor on the PND term of the source (Eqs. 1-4) within "
+                                                        "border_band: a PND measured through the map is no "
+                                                        "density measure to correct (1 = as elsewhere)")
+    border_band: float = _spec(3.0, lo=0.0, hi=20.0, doc="half-width of the border band, in coarse spacings (the "
+                                                          "factors fade to 1 over one more)")
     restart: int = _spec(10, lo=2, hi=500, doc="GMRES restart length (the multiresolution PPE is asymmetric)")
     gmres: str = _spec("fgmres", choices=("fgmres", "jax"),
                        doc="fgmres: right-preconditioned, stops at the Arnoldi step that meets the tolerance; "
@@ -211,6 +227,7 @@ class Config:
     pressure: PressureConfig = _spec(default_factory=PressureConfig)
     free_surface: FreeSurfaceConfig = _spec(default_factory=FreeSurfaceConfig)
     collision: CollisionConfig = _spec(default_factory=CollisionConfig)
+    shifting: ShiftingConfig = _spec(default_factory=ShiftingConfig)
     neighbors: NeighborConfig = _spec(default_factory=NeighborConfig)
     multigrid: MultigridConfig = _spec(default_factory=MultigridConfig)
     multires: MultiresConfig = _spec(default_factory=MultiresConfig)
@@ -410,6 +427,8 @@ def _validate(cfg: Config) -> None:
 
 def _validate_multires(cfg: Config) -> None:
     m = cfg.multires
+    if cfg.shifting.enabled and cfg.shifting.region == "border" and not m.enabled:
+        raise ConfigError("shifting.region: 'border' needs multires.enabled: true (single resolution: use 'all')")
     if not m.enabled:
         return
     if cfg.tank.on_escape != "stop":

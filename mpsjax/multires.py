@@ -441,6 +441,14 @@ class BorderMapping:
         forced = table.set(reference_position=jnp.full_like(table.reference_position, jnp.inf))
         return self.update(position, forced, active)
 
+    def band(self, position: jnp.ndarray, width: float) -> jnp.ndarray:
+        """(N,) 1 within `width` coarse spacings of the fine box's border (either side), 0 beyond one more, smooth
+        between: the rows whose neighbourhoods the map builds or that border on them."""
+        outside, inside = _box_distances(position, jnp.asarray(self.lo, position.dtype),
+                                         jnp.asarray(self.hi, position.dtype))
+        s = jnp.clip((jnp.maximum(outside, inside) / (2 * self.l_fine) - width), 0.0, 1.0)
+        return 1.0 - s * s * (3.0 - 2.0 * s)
+
     def update_batch(self, position, table, active):
         raise NotImplementedError("multires: batched sweeps over a multiresolution model are not supported yet")
 

@@ -48,6 +48,20 @@ def divergence(u: jnp.ndarray, pairs: Pairs, weights: jnp.ndarray, n0: float) ->
     return (dim / n0) * jnp.sum(coef, axis=1)
 
 
+def pnd_gradient(pairs: Pairs, re: float | jnp.ndarray) -> jnp.ndarray:
+    """grad n_i = sum_j re x_ij / r_ij^3 (the kernel w = re/r - 1 differentiated at r_i), slot factors applied.
+
+    It points toward the crowded side; on a full lattice it is zero. Used by particle shifting.
+    """
+    re = jnp.asarray(re)
+    re = re[:, None] if re.ndim == 1 else re
+    inside = pairs.valid & (pairs.r < re)
+    c = jnp.where(inside, re / jnp.where(inside, pairs.r, 1.0) ** 3, 0.0)
+    if pairs.factor is not None:
+        c = c * pairs.factor
+    return jnp.sum(c[None] * pairs.xij, axis=2).T
+
+
 def neighbour_count(pairs: Pairs, radius: float) -> jnp.ndarray:
     """Number of neighbours closer than `radius` (for the neighbour-count free-surface criterion)."""
     return jnp.sum(pairs.r < radius, axis=1)

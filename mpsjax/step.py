@@ -21,7 +21,15 @@ from mpsjax import multigrid, multires, ppe
 from mpsjax.collision import collide
 from mpsjax.geometry import DUMMY, FLUID
 from mpsjax.model import Model, Params, ParticleState
-from mpsjax.operators import corrective_matrix, divergence, gradient, laplacian, neighbour_count, number_density
+from mpsjax.operators import (
+    corrective_matrix,
+    divergence,
+    gradient,
+    laplacian,
+    neighbour_count,
+    number_density,
+)
+from mpsjax.shifting import displacement as shifting_displacement
 
 
 @jax.tree_util.register_dataclass
@@ -177,6 +185,17 @@ def make_substages(model: Model) -> Stages:
     remove_escaped = cfg.tank.on_escape == "remove"
     parking_height = float(model.upper[-1]) + 4.0 * float(model.c_lap.re)  # beyond every kernel of the domain
     refresh = cfg.multigrid.refresh
+    shifting = cfg.shifting
+    mr = cfg.multires
+    border_pnd = 1.0 - mr.border_pnd if model.multires else 0.0  # the part of the PND term dropped in the band
+
+    def shift(ps, surface, moving, r, params):
+        """Particle shifting (`mpsjax.shifting`), limited to the border band with region 'border'."""
+        dr = shifting_displacement(ps, surface, moving, re=re_n, l0=l0, n0=n0_n, coefficient=shifting.coefficient,
+                                   speed=params.c_s, dt=params.dt, limit=shifting.limit)
+        if shifting.region == "border":
+            dr = dr * model.search.band(r, mr.border_band)[:, None]
+        return dr
 
     def gravity_vector(params):
         return jnp.concatenate([jnp.zeros(model.dim - 1, dtype), -params.gravity[None]])
@@ -209,6 +228,8 @@ def make_substages(model: Model) -> Stages:
         surface = model.is_surface(n_star, neighbour_count(ps, re_l)) & carrier & here
         unknown = carrier & here & ~surface
         n_src = n_star if source.pnd == "n*" else pred.n_t
+        if border_pnd:  # the PND term eased near the border: there the PND is a measurement through the map
+            n_src = n_src + border_pnd * model.search.band(pred.r_star, mr.border_band) * (n0_n - n_src)
         div = divergence(u_star, pn, pn.weight(re_g), n0_g) if source.uses_divergence else None
         s = source(params, l0, n_src, n0_n, div)
         shift = source.compressibility_shift(params, l0)
@@ -255,6 +276,8 @@ def make_substages(model: Model) -> Stages:
         moving = fluid & live(state)
         du = jnp.where(moving[:, None], -(dt / rho) * grad_p, 0.0)
         position = prob.r_star + dt * du
+        if shifting.enabled:  # from the pairs at r*: the shift is a small fraction of l0
+            position = position + shift(ps, prob.surface, moving, prob.r_star, params)
         velocity = prob.u_star + du
         outside = jnp.any((position < lower) | (position > upper), axis=1) & moving
         active, removed = state.active, jnp.zeros_like(outside)
