@@ -66,8 +66,7 @@ def stages(model, state, nbrs, params, repeat: int) -> dict:
     ms["step"], _ = _timed(step, state, nbrs, params, repeat=repeat)
     ms["predict"], pred = _timed(jax.jit(st.predict), state, nbrs, params, repeat=repeat)
     if model.multires:
-        ms["convert"], _ = _timed(jax.jit(lambda p, s, t: _convert(model, p, s, t)), pred, state, nbrs,
-                                 repeat=repeat)
+        ms["convert"], _ = _timed(jax.jit(lambda p, s: _convert(model, p, s)), pred, state, repeat=repeat)
         ms["map_kept"], nb = _timed(jax.jit(model.search.update), pred.r_star, nbrs, state.active, repeat=repeat)
         ms["map_rebuilt"], _ = _timed(jax.jit(model.search.rebuild), pred.r_star, nbrs, state.active,
                                        repeat=repeat)

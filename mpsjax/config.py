@@ -156,10 +156,6 @@ class MultiresConfig:
                                                         "density measure to correct (1 = as elsewhere)")
     border_band: float = _spec(3.0, lo=0.0, hi=20.0, doc="half-width of the border band, in coarse spacings (the "
                                                           "factors fade to 1 over one more)")
-    split_clearance: float = _spec(0.0, lo=0.0, hi=1.0, doc="a coarse particle in the fine box splits once its "
-                                                             "four child sites are this far (fine spacings) from "
-                                                             "every fine particle, or two coarse spacings deep "
-                                                             "(0: at once)")
     restart: int = _spec(10, lo=2, hi=500, doc="GMRES restart length (the multiresolution PPE is asymmetric)")
     gmres: str = _spec("fgmres", choices=("fgmres", "jax"),
                        doc="fgmres: right-preconditioned, stops at the Arnoldi step that meets the tolerance; "

@@ -536,7 +536,7 @@ class Conversion:
 
 def convert(mapping: BorderMapping, fluid_slot: np.ndarray, position: jnp.ndarray, velocity: jnp.ndarray,
             pressure: jnp.ndarray, pnd: jnp.ndarray | None, active: jnp.ndarray, park: np.ndarray,
-            max_per_step: int, table: MappedTable | None = None, clearance: float = 0.0) -> Conversion:
+            max_per_step: int) -> Conversion:
     """Resolution changes of fluid particles that crossed the border by more than l0/2 (hysteresis), jittable.
 
     Fine -> coarse: four fine particles that left the fine box and lie in one 2x2 block become one coarse particle
@@ -545,12 +545,6 @@ def convert(mapping: BorderMapping, fluid_slot: np.ndarray, position: jnp.ndarra
     the fine box becomes four fine ones at +-l0/2 around it with its velocity (mass, momentum and centre of mass
     conserved). Slots come from the spare (inactive) fluid slots of each resolution; freed slots are parked at
     `park`. At most `max_per_step` of each kind per step; the rest wait for the next step.
-
-    With a `table` (the border map of the step) and `clearance` > 0, a coarse particle splits only once each of
-    its four child sites is at least `clearance` fine spacings from every active fine particle (found through the
-    fine rows of the map, which list the coarse particles near them), or once it is more than two coarse spacings
-    deep in the box: children dropped onto fine particles overlap them, and the collision that pushes them apart
-    is an expansion the PPE answers with a negative pressure over the whole tank.
     """
     n = position.shape[0]
     lf = mapping.l_fine
@@ -563,10 +557,6 @@ def convert(mapping: BorderMapping, fluid_slot: np.ndarray, position: jnp.ndarra
     hyst = 0.5 * lf
     leave = active & fine & fluid & ~inside & (dist > hyst)
     enter = active & ~fine & fluid & inside & (depth > hyst)
-    if table is not None and clearance > 0:
-        enter = jax.lax.cond(jnp.any(enter), lambda e: e & ((_child_clearance(mapping, position, active, e, table)
-                                                             >= clearance * lf) | (depth > 4 * lf)),
-                             lambda e: e, enter)
     nt = pnd if pnd is not None else jnp.zeros(n, dtype)
     zero = jnp.zeros((), jnp.int32)
     unchanged = Conversion(position=position, velocity=velocity, pressure=pressure, pnd=nt, active=active,
@@ -577,26 +567,6 @@ def convert(mapping: BorderMapping, fluid_slot: np.ndarray, position: jnp.ndarra
                                                     pressure, nt, active, park, max_per_step),
                      lambda: unchanged)
     return c if pnd is not None else dataclasses.replace(c, pnd=None)
-
-
-_CHILD_OFFSETS = ((-1.0, -1.0), (1.0, -1.0), (-1.0, 1.0), (1.0, 1.0))  # x l_fine/2: a split's four fine sites
-
-
-def _child_clearance(mapping: BorderMapping, x: jnp.ndarray, active: jnp.ndarray, enter: jnp.ndarray,
-                     table: MappedTable) -> jnp.ndarray:
-    """(N,) distance from the nearest child site of each entering coarse particle to an active fine particle
-    (inf for the rest): over the fine rows of the map, whose slots list the coarse particles near them."""
-    n, nf = x.shape[0], mapping.n_fine
-    idx = table.idx[:nf]
-    j = jnp.where((idx < n) & active[:nf, None], idx, n)
-    hit = (j < n) & jnp.concatenate([enter, jnp.zeros(1, bool)])[j]
-    offsets = 0.5 * mapping.l_fine * jnp.asarray(_CHILD_OFFSETS, x.dtype)
-    xj = jnp.stack([jnp.concatenate([x[:, a], jnp.zeros(1, x.dtype)])[j] for a in range(x.shape[1])])  # (d, nf, K)
-    rel = xj - x[:nf].T[:, :, None]
-    d2 = jnp.min(jnp.stack([sum((rel[a] + offsets[c, a]) ** 2 for a in range(x.shape[1]))
-                            for c in range(4)]), axis=0)
-    d2 = jnp.where(hit, d2, jnp.inf)
-    return jnp.sqrt(jax.ops.segment_min(d2.ravel(), jnp.where(hit, j, n).ravel(), num_segments=n + 1)[:n])
 
 
 def _merge_split(mapping: BorderMapping, fluid, fine, leave, enter, position, velocity, pressure, nt, active,
@@ -636,7 +606,7 @@ def _merge_split(mapping: BorderMapping, fluid, fine, leave, enter, position, ve
     (fslot,) = jnp.nonzero(free_f, size=4 * g, fill_value=n)
     n_split = jnp.minimum(jnp.sum(enter), jnp.sum(free_f) // 4)
     ok_s = (jnp.arange(g) < n_split) & (src < n)
-    offsets = 0.5 * lf * jnp.asarray(_CHILD_OFFSETS, dtype)
+    offsets = 0.5 * lf * jnp.asarray([[-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]], dtype)
     srcc = jnp.clip(src, 0, n - 1)
     cx = (x[srcc][:, None, :] + offsets[None]).reshape(-1, x.shape[1])
     child = jnp.where(jnp.repeat(ok_s, 4), fslot, n)

@@ -343,7 +343,7 @@ def make_step(model: Model) -> Callable:
     def step(state: ParticleState, nbrs, params: Params):
         pred = predict(state, nbrs, params)
         if model.multires:
-            pred, state, count, short = _convert(model, pred, state, nbrs)
+            pred, state, count, short = _convert(model, pred, state)
             old = nbrs
             nbrs = search.update(jax.lax.stop_gradient(pred.r_star), nbrs, state.active)
             if pred.n_t is not None:  # n^t through the map the PPE uses: a map change is no phantom compression
@@ -369,13 +369,11 @@ def make_step(model: Model) -> Callable:
     return step
 
 
-def _convert(model: Model, pred: Prediction, state: ParticleState, table):
-    """Resolution changes at r* (see `multires.convert`; `table` the map of the step before, whose skin covers
-    r*): prediction and state with the new particles."""
+def _convert(model: Model, pred: Prediction, state: ParticleState):
+    """Resolution changes at r* (see `multires.convert`): prediction and state with the new particles."""
     fluid_slot = model.kind == FLUID
     c = multires.convert(model.search, fluid_slot, pred.r_star, pred.u_star, state.pressure, pred.n_t,
-                         state.active, model.park, model.cfg.multires.max_conversions, table,
-                         model.cfg.multires.split_clearance)
+                         state.active, model.park, model.cfg.multires.max_conversions)
     pred = Prediction(u_star=c.velocity, r_star=c.position, n_t=c.pnd)
     state = dataclasses.replace(state, pressure=c.pressure, active=c.active)
     return pred, state, 4 * (c.merged + c.split), c.out_of_slots

@@ -349,30 +349,6 @@ def test_crossing_particles_change_resolution_conserving_mass_momentum_and_centr
     assert np.all(np.asarray(c.position)[~act] == park)
 
 
-@pytest.mark.parametrize("coarse_x, fine_x, splits", [
-    ((0.19, 0.10), (0.186, 0.096), False),  # a fine particle on a child site: the coarse particle waits
-    ((0.19, 0.10), (0.17, 0.10), True),  # every child site 1.5 l0 clear
-    ((0.15, 0.10), (0.146, 0.096), True),  # more than two coarse spacings deep: it splits regardless
-])
-def test_a_coarse_particle_splits_only_where_its_children_do_not_land_on_fine_particles(coarse_x, fine_x, splits):
-    from mpsjax.multires import convert
-
-    nf, nc = 8, 2
-    mapping = BorderMapping.create(np.zeros(2) - 0.1, np.ones(2) * 0.4, lo=np.array([-np.inf, -np.inf]),
-                                   hi=np.array([0.2, np.inf]), l_fine=L0, n_fine=nf, n_particles=nf + nc,
-                                   re_max=3.1, skin=0.0, capacity_multiplier=1.3)
-    park = np.array([-0.09, -0.09])
-    x = np.tile(park, (nf + nc, 1))
-    x[0], x[nf], x[nf + 1] = fine_x, coarse_x, (0.3, 0.1)
-    active = np.zeros(nf + nc, bool)
-    active[[0, nf, nf + 1]] = True
-    table = mapping.allocate(jnp.asarray(x), active=jnp.asarray(active))
-    args = (jnp.asarray(x), jnp.zeros((nf + nc, 2)), jnp.zeros(nf + nc), None, jnp.asarray(active), park, 8)
-    c = convert(mapping, np.ones(nf + nc, bool), *args, table, 0.7)
-    assert int(c.split) == int(splits)
-    assert int(convert(mapping, np.ones(nf + nc, bool), *args).split) == 1  # without the rule: at once
-
-
 def test_conversion_waits_and_says_so_when_no_spare_slot_is_left():
     from mpsjax.multires import convert
 
