@@ -427,3 +427,22 @@ def test_a_small_dam_break_flows_across_the_border_conserving_fluid_volume(tmp_p
     np.testing.assert_allclose(vols, vols[0], rtol=1e-12)  # 1 coarse = 4 fine, exactly
     assert np.max(np.asarray(res.state.position)[np.asarray(res.state.active) & (res.model.kind == 0), 0]) > 0.25
 
+
+
+def test_still_water_across_the_border_stays_within_a_few_percent_of_rho_g_h():
+    """Issue 5, stage 3, at 2 cm / 4 cm for 2 s: with the border band (eased PND, shifting) the bottom pressure on
+    both sides stays near rho g H. Without it (multires.border_pnd=1, shifting off) the same tank is unstable
+    from about 0.9 s: the 90th percentile of |p/rho g H - 1| over 0.5-2 s is about 0.1 (0.06 over 0.3-1.5 s)."""
+    from mpsjax.simulate import run
+
+    cfg = load_config(ROOT / "configs" / "hydrostatic_multires.yaml", [
+        "particle_spacing=0.02", "tank.length=0.64", "fluid.blocks=[[0, 0, 0.64, 0.48]]", "reference_height=0.48",
+        "multires.fine_region=[-.inf, -.inf, 0.32, .inf]", "time.dt=1e-3", "time.end=2.0", "time.output_every=0.5"])
+    res = run(cfg)
+    t = np.asarray(res.diagnostics["time"])
+    late = t > 0.5
+    for name in ("bottom_fine", "bottom_coarse"):
+        p = np.asarray(res.probes[name]) / (997.0 * 9.81 * 0.48)
+        assert abs(p[late].mean() - 1.0) < 0.02, name
+        assert np.percentile(np.abs(p[late] - 1.0), 90) < 0.05, name
+    assert np.asarray(res.diagnostics["max_speed"]).max() < 1.0
