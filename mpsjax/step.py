@@ -21,14 +21,7 @@ from mpsjax import multigrid, multires, ppe
 from mpsjax.collision import collide
 from mpsjax.geometry import DUMMY, FLUID
 from mpsjax.model import Model, Params, ParticleState
-from mpsjax.operators import (
-    corrective_matrix,
-    divergence,
-    gradient,
-    laplacian,
-    neighbour_count,
-    number_density,
-)
+from mpsjax.operators import corrective_matrix, divergence, gradient, laplacian, neighbour_count, number_density
 from mpsjax.shifting import displacement as shifting_displacement
 
 
@@ -187,9 +180,9 @@ def make_substages(model: Model) -> Stages:
     refresh = cfg.multigrid.refresh
     shifting = cfg.shifting
     mr = cfg.multires
-    border_pnd = 1.0 - mr.border_pnd if model.multires else 0.0  # the part of the PND term dropped in the band
+    pnd_dropped = 1.0 - mr.border_pnd if model.multires else 0.0  # the part of the PND term left out in the band
 
-    def shift(ps, surface, moving, r, params):
+    def particle_shift(ps, surface, moving, r, params):
         """Particle shifting (`mpsjax.shifting`), limited to the border band with region 'border'."""
         dr = shifting_displacement(ps, surface, moving, re=re_n, l0=l0, n0=n0_n, coefficient=shifting.coefficient,
                                    speed=params.c_s, dt=params.dt, limit=shifting.limit)
@@ -228,8 +221,8 @@ def make_substages(model: Model) -> Stages:
         surface = model.is_surface(n_star, neighbour_count(ps, re_l)) & carrier & here
         unknown = carrier & here & ~surface
         n_src = n_star if source.pnd == "n*" else pred.n_t
-        if border_pnd:  # the PND term eased near the border: there the PND is a measurement through the map
-            n_src = n_src + border_pnd * model.search.band(pred.r_star, mr.border_band) * (n0_n - n_src)
+        if pnd_dropped:  # the PND term eased near the border: there the PND is a measurement through the map
+            n_src = n_src + pnd_dropped * model.search.band(pred.r_star, mr.border_band) * (n0_n - n_src)
         div = divergence(u_star, pn, pn.weight(re_g), n0_g) if source.uses_divergence else None
         s = source(params, l0, n_src, n0_n, div)
         shift = source.compressibility_shift(params, l0)
@@ -277,7 +270,7 @@ def make_substages(model: Model) -> Stages:
         du = jnp.where(moving[:, None], -(dt / rho) * grad_p, 0.0)
         position = prob.r_star + dt * du
         if shifting.enabled:  # from the pairs at r*: the shift is a small fraction of l0
-            position = position + shift(ps, prob.surface, moving, prob.r_star, params)
+            position = position + particle_shift(ps, prob.surface, moving, prob.r_star, params)
         velocity = prob.u_star + du
         outside = jnp.any((position < lower) | (position > upper), axis=1) & moving
         active, removed = state.active, jnp.zeros_like(outside)
