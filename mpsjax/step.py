@@ -74,6 +74,7 @@ class PressureProblem:
     coupling: multigrid.Coupling | None = None  # K P of this step to `preconditioner` (`multigrid.coupled`)
     near: object = None  # pair geometry at r* of the near sub-table (short-range operators), None: use `pairs`
     carrier_near: jnp.ndarray | None = None  # non-dummy mask of its slots
+    band: jnp.ndarray | None = None  # (N,) the multiresolution border band at r* (`BorderMapping.band`), or None
 
 
 class Stages(NamedTuple):
@@ -181,14 +182,13 @@ def make_substages(model: Model) -> Stages:
     shifting = cfg.shifting
     mr = cfg.multires
     pnd_dropped = 1.0 - mr.border_pnd if model.multires else 0.0  # the part of the PND term left out in the band
+    border_shift = shifting.enabled and shifting.region == "border"
 
-    def particle_shift(ps, surface, moving, r, params):
+    def particle_shift(ps, surface, moving, band, params):
         """Particle shifting (`mpsjax.shifting`), limited to the border band with region 'border'."""
         dr = shifting_displacement(ps, surface, moving, re=re_n, l0=l0, n0=n0_n, coefficient=shifting.coefficient,
                                    speed=params.c_s, dt=params.dt, limit=shifting.limit)
-        if shifting.region == "border":
-            dr = dr * model.search.band(r, mr.border_band)[:, None]
-        return dr
+        return dr * band[:, None] if border_shift else dr
 
     def gravity_vector(params):
         return jnp.concatenate([jnp.zeros(model.dim - 1, dtype), -params.gravity[None]])
@@ -221,8 +221,9 @@ def make_substages(model: Model) -> Stages:
         surface = model.is_surface(n_star, neighbour_count(ps, re_l)) & carrier & here
         unknown = carrier & here & ~surface
         n_src = n_star if source.pnd == "n*" else pred.n_t
+        band = model.search.band(pred.r_star, mr.border_band) if pnd_dropped or border_shift else None
         if pnd_dropped:  # the PND term eased near the border: there the PND is a measurement through the map
-            n_src = n_src + pnd_dropped * model.search.band(pred.r_star, mr.border_band) * (n0_n - n_src)
+            n_src = n_src + pnd_dropped * band * (n0_n - n_src)
         div = divergence(u_star, pn, pn.weight(re_g), n0_g) if source.uses_divergence else None
         s = source(params, l0, n_src, n0_n, div)
         shift = source.compressibility_shift(params, l0)
@@ -241,7 +242,7 @@ def make_substages(model: Model) -> Stages:
         carrier_near = None if pn is ps else pn.neighbour_values(carrier, fill=False)
         return PressureProblem(system=system, rhs=f, pairs=ps, u_star=u_star, r_star=pred.r_star,
                                surface=surface, unknown=unknown, carrier_j=carrier_j, preconditioner=hier, coupling=cpl,
-                               near=None if pn is ps else pn, carrier_near=carrier_near)
+                               near=None if pn is ps else pn, carrier_near=carrier_near, band=band)
 
     pressure_solve = make_pressure_solve(model)
 
@@ -270,7 +271,7 @@ def make_substages(model: Model) -> Stages:
         du = jnp.where(moving[:, None], -(dt / rho) * grad_p, 0.0)
         position = prob.r_star + dt * du
         if shifting.enabled:  # from the pairs at r*: the shift is a small fraction of l0
-            position = position + particle_shift(ps, prob.surface, moving, prob.r_star, params)
+            position = position + particle_shift(ps, prob.surface, moving, prob.band, params)
         velocity = prob.u_star + du
         outside = jnp.any((position < lower) | (position > upper), axis=1) & moving
         active, removed = state.active, jnp.zeros_like(outside)
