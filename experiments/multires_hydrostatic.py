@@ -71,12 +71,14 @@ def main(argv: list[str] | None = None) -> dict:
            **{f"{k}_over_H": float(v[late].mean() / depth) for k, v in levels.items()},
            "left_5pct_at_s": _stable_until(t, bottom, rgh, 0.05),
            "left_10pct_at_s": _stable_until(t, bottom, rgh, 0.10),
+           **_excursions(t, bottom, rgh),
            "max_speed": float(ms.max()), "max_speed_late": float(ms[late].max()),
            "volume_change": float(vol[-1] / vol[0] - 1), "volume_max_change": float(np.max(np.abs(
                np.array(vol) / vol[0] - 1))),
            "snapshot_times": times, "rms_speed_near_border": rms_near, "rms_speed_far_from_border": rms_far}
     if res is not None:
-        out.update(converted=int(d["converted"].sum()), wall_s=wall, n_slots=res.model.n_particles,
+        out.update(converted=int(d["converted"].sum()), wall_s=wall, reallocations=res.reallocations,
+                   n_slots=res.model.n_particles,
                    ppe_iterations_mean=float(d["ppe_iterations"].mean()))
     (args.out / "multires_hydrostatic.json").write_text(json.dumps(out, indent=2))
     plot(t, bottom, rgh, times, vol, args.out / "multires_hydrostatic.png")
@@ -93,6 +95,17 @@ def _stable_until(t: np.ndarray, bottom: dict, rgh: float, band: float, settle: 
         off |= np.abs(v / rgh - 1.0) > band
     off &= t > settle
     return float(t[np.argmax(off)]) if off.any() else float(t[-1])
+
+
+def _excursions(t: np.ndarray, bottom: dict, rgh: float, settle: float = 0.2) -> dict:
+    """Steps after the start-up transient at which either bottom probe is off rho g H by more than 5 % and 10 %,
+    and the extremes of p / rho g H over them: the one-step dips the means hide."""
+    late = t > settle
+    ratio = np.stack([v[late] / rgh for v in bottom.values()])
+    off = np.abs(ratio - 1.0)
+    return {"steps_after_settle": int(late.sum()), "steps_beyond_5pct": int(np.sum(np.any(off > 0.05, axis=0))),
+            "steps_beyond_10pct": int(np.sum(np.any(off > 0.10, axis=0))),
+            "min_over_rho_g_H": float(ratio.min()), "max_over_rho_g_H": float(ratio.max())}
 
 
 def plot(t, bottom, rgh, times, vol, path: Path) -> None:

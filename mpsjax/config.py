@@ -151,6 +151,10 @@ class MultiresConfig:
                                                     "border, as a fraction of all fluid expressed in it")
     max_conversions: int = _spec(64, lo=1, hi=100000, doc="resolution changes of each kind per step at most "
                                                            "(the rest wait a step)")
+    split: str = _spec("clear", choices=("clear", "lattice"),
+                       doc="children of a coarse particle that entered the fine box: clear = the 2x2 pattern "
+                           "(turned, or moved by l0/4) farthest from the fine particles already there; lattice = "
+                           "always at +-l0/2 around it")
     border_pnd: float = _spec(0.0, lo=0.0, hi=1.0, doc="factor on the PND term of the source (Eqs. 1-4) within "
                                                         "border_band: a PND measured through the map is no "
                                                         "density measure to correct (1 = as elsewhere)")

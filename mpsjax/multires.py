@@ -536,14 +536,16 @@ class Conversion:
 
 def convert(mapping: BorderMapping, fluid_slot: np.ndarray, position: jnp.ndarray, velocity: jnp.ndarray,
             pressure: jnp.ndarray, pnd: jnp.ndarray | None, active: jnp.ndarray, park: np.ndarray,
-            max_per_step: int) -> Conversion:
+            max_per_step: int, table: MappedTable | None = None) -> Conversion:
     """Resolution changes of fluid particles that crossed the border by more than l0/2 (hysteresis), jittable.
 
     Fine -> coarse: four fine particles that left the fine box and lie in one 2x2 block become one coarse particle
     at their centroid with their mean velocity (mass 4 m_fine = m_coarse and momentum conserved exactly); fewer
     than four wait, as fine particles, until the block holds four. Coarse -> fine: a coarse particle that entered
-    the fine box becomes four fine ones at +-l0/2 around it with its velocity (mass, momentum and centre of mass
-    conserved). Slots come from the spare (inactive) fluid slots of each resolution; freed slots are parked at
+    the fine box becomes four fine ones on a 2x2 lattice of spacing l0 around it with its velocity (mass and momentum
+    conserved). Without `table` the four sit at +-l0/2 (centre of mass conserved too); with the step's map `table`
+    the pattern is the one of `SPLIT_PATTERNS` that keeps the four farthest from the fine particles already there
+    (`_child_sites`). Slots come from the spare (inactive) fluid slots of each resolution; freed slots are parked at
     `park`. At most `max_per_step` of each kind per step; the rest wait for the next step.
     """
     n = position.shape[0]
@@ -564,13 +566,13 @@ def convert(mapping: BorderMapping, fluid_slot: np.ndarray, position: jnp.ndarra
     # the sort and scatters below only where a merge (four leavers in a block) or a split can happen
     possible = (jnp.sum(leave) >= 4) | jnp.any(enter)
     c = jax.lax.cond(possible, lambda: _merge_split(mapping, fluid, fine, leave, enter, position, velocity,
-                                                    pressure, nt, active, park, max_per_step),
+                                                    pressure, nt, active, park, max_per_step, table),
                      lambda: unchanged)
     return c if pnd is not None else dataclasses.replace(c, pnd=None)
 
 
 def _merge_split(mapping: BorderMapping, fluid, fine, leave, enter, position, velocity, pressure, nt, active,
-                 park, max_per_step: int) -> Conversion:
+                 park, max_per_step: int, table: MappedTable | None = None) -> Conversion:
     """The resolution changes of `convert` for the particles flagged to leave (fine) or enter (coarse) the box."""
     n = position.shape[0]
     lf = mapping.l_fine
@@ -606,9 +608,12 @@ def _merge_split(mapping: BorderMapping, fluid, fine, leave, enter, position, ve
     (fslot,) = jnp.nonzero(free_f, size=4 * g, fill_value=n)
     n_split = jnp.minimum(jnp.sum(enter), jnp.sum(free_f) // 4)
     ok_s = (jnp.arange(g) < n_split) & (src < n)
-    offsets = 0.5 * lf * jnp.asarray([[-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]], dtype)
     srcc = jnp.clip(src, 0, n - 1)
-    cx = (x[srcc][:, None, :] + offsets[None]).reshape(-1, x.shape[1])
+    cx = x[srcc][:, None, :] + jnp.asarray(SPLIT_PATTERNS[0], dtype)[None] * lf
+    if table is not None:  # a merge alone (or strays waiting to merge) needs no sites: most steps with a branch here
+        cx = jax.lax.cond(jnp.any(ok_s), lambda: _child_sites(mapping, x, srcc, active & fine & ~gone, table),
+                          lambda: cx)
+    cx = cx.reshape(-1, x.shape[1])
     child = jnp.where(jnp.repeat(ok_s, 4), fslot, n)
     split_src = jnp.zeros(n, bool).at[jnp.where(ok_s, src, n)].set(True, mode="drop")
     # ---- apply: deactivate the sources, activate the targets
@@ -627,6 +632,58 @@ def _merge_split(mapping: BorderMapping, fluid, fine, leave, enter, position, ve
     return Conversion(position=x, velocity=u, pressure=p, pnd=nt, active=act,
                       merged=jnp.sum(ok_g).astype(jnp.int32), split=jnp.sum(ok_s).astype(jnp.int32),
                       out_of_slots=short)
+
+
+def _split_patterns() -> np.ndarray:
+    """(P, 4, 2) candidate child offsets of a split, in fine spacings: the 2x2 lattice turned by 0, 22.5, 45 and
+    67.5 degrees, each centred on the parent and moved by l0/4 along either axis (the first: the plain lattice)."""
+    square = 0.5 * np.array([[-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]])
+    moves = 0.25 * np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    out = []
+    for m in moves:
+        for a in np.arange(4) * np.pi / 8:
+            rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+            out.append(square @ rot.T + m)
+    return np.stack(out)
+
+
+SPLIT_PATTERNS = _split_patterns()
+SPLIT_MOVE_COST = 0.05  # a moved pattern (centre of mass off the parent's) must clear by this much more, fine l0
+SPLIT_NEAREST = 24  # fine particles nearest the parent that the choice of pattern looks at
+
+
+def _child_sites(mapping: BorderMapping, x: jnp.ndarray, parent: jnp.ndarray, fine_live: jnp.ndarray,
+                 table: MappedTable) -> jnp.ndarray:
+    """(G, 4, d) sites of the children of the splitting coarse particles `parent`: of `SPLIT_PATTERNS`, the one
+    whose nearest fine particle is farthest (a moved one only if clearer by SPLIT_MOVE_COST l0).
+
+    Four children at fixed +-l0/2 often land on fine particles already there (n/n0 up to 2.5), and the collision
+    that parts them is an expansion the PPE answers with a negative pressure over the fine side. The fine
+    particles near a parent are read from the map: the fine representatives in its coarse row and their fine
+    rows (each fine particle of the band is within one block of a representative)."""
+    n, lf = x.shape[0], mapping.l_fine
+    nf = mapping.n_fine
+    row = table.idx[parent]  # (G, Kc): coarse and simplified fine particles
+    reps = jnp.where((row < nf), row, n)
+    reps = jnp.where(fine_live[jnp.clip(reps, 0, n - 1)] & (reps < n), reps, n)
+    two_hop = jnp.where(reps[:, :, None] < n, table.idx[jnp.clip(reps, 0, n - 1)], n)  # (G, Kc, Kf)
+    cand = jnp.concatenate([reps, two_hop.reshape(reps.shape[0], -1)], axis=1)
+    cand = jnp.where(cand < nf, cand, n)
+    cand = jnp.where(fine_live[jnp.clip(cand, 0, n - 1)], cand, n)
+    cand = jnp.sort(cand, axis=1)
+    cand = jnp.where(jnp.concatenate([jnp.ones_like(cand[:, :1], bool), cand[:, 1:] != cand[:, :-1]], axis=1),
+                     cand, n)  # each fine particle once
+    centre = x[parent]
+    d2 = jnp.where(cand < n, jnp.sum((x[jnp.clip(cand, 0, n - 1)] - centre[:, None]) ** 2, axis=-1), jnp.inf)
+    k = min(SPLIT_NEAREST, cand.shape[1])
+    neg, pos = jax.lax.top_k(-d2, k)
+    near = jnp.take_along_axis(cand, pos, axis=1)
+    rel = jnp.where((near < n)[..., None], x[jnp.clip(near, 0, n - 1)] - centre[:, None], jnp.inf)  # (G, k, d)
+    sites = jnp.asarray(SPLIT_PATTERNS, x.dtype) * lf  # (P, 4, d)
+    gap = jnp.sqrt(jnp.min(jnp.sum((sites[None, :, :, None] - rel[:, None, None]) ** 2, axis=-1), axis=(2, 3)))
+    moved = jnp.asarray(np.any(np.abs(SPLIT_PATTERNS.mean(axis=1)) > 0, axis=1))
+    best = jnp.argmax(gap - jnp.where(moved, SPLIT_MOVE_COST * lf, 0.0)[None], axis=1)
+    return centre[:, None] + sites[best]
 
 
 @jax.tree_util.register_dataclass

@@ -337,7 +337,7 @@ def make_step(model: Model) -> Callable:
     def step(state: ParticleState, nbrs, params: Params):
         pred = predict(state, nbrs, params)
         if model.multires:
-            pred, state, count, short = _convert(model, pred, state)
+            pred, state, count, short = _convert(model, pred, state, nbrs)
             old = nbrs
             nbrs = search.update(jax.lax.stop_gradient(pred.r_star), nbrs, state.active)
             if pred.n_t is not None:  # n^t through the map the PPE uses: a map change is no phantom compression
@@ -363,11 +363,13 @@ def make_step(model: Model) -> Callable:
     return step
 
 
-def _convert(model: Model, pred: Prediction, state: ParticleState):
-    """Resolution changes at r* (see `multires.convert`): prediction and state with the new particles."""
+def _convert(model: Model, pred: Prediction, state: ParticleState, nbrs=None):
+    """Resolution changes at r* (see `multires.convert`): prediction and state with the new particles; with the map
+    `nbrs` a split places its children clear of the fine particles near it."""
     fluid_slot = model.kind == FLUID
     c = multires.convert(model.search, fluid_slot, pred.r_star, pred.u_star, state.pressure, pred.n_t,
-                         state.active, model.park, model.cfg.multires.max_conversions)
+                         state.active, model.park, model.cfg.multires.max_conversions,
+                         nbrs if model.cfg.multires.split == "clear" else None)
     pred = Prediction(u_star=c.velocity, r_star=c.position, n_t=c.pnd)
     state = dataclasses.replace(state, pressure=c.pressure, active=c.active)
     return pred, state, 4 * (c.merged + c.split), c.out_of_slots

@@ -349,6 +349,41 @@ def test_crossing_particles_change_resolution_conserving_mass_momentum_and_centr
     assert np.all(np.asarray(c.position)[~act] == park)
 
 
+def test_split_children_are_placed_clear_of_the_fine_particles_already_there():
+    from mpsjax.multires import convert
+
+    pos, nf, mapping = _block()
+    x = pos.copy()
+    active = np.ones(len(x), bool)
+    park = np.array([-0.5, -0.5])
+    centre = np.array([0.16, 0.15])  # a 2x2 hole in the fine lattice, 3.5 l0 inside the box (border x = 0.2)
+    hole = np.nonzero(np.all(np.abs(pos[:nf] - centre) < L0, axis=1))[0]
+    assert len(hole) == 4
+    x[hole], active[hole] = park, False
+    parent = len(x) - 1  # a coarse particle that entered the box, off the hole's centre by l0/2
+    x[parent] = centre + [0.5 * L0, 0.0]
+    table = mapping.allocate(jnp.asarray(x), active=jnp.asarray(active))
+    u = np.where(active[:, None], [0.3, -0.1], 0.0)
+    args = (jnp.asarray(x), jnp.asarray(u), jnp.zeros(len(x)), None, jnp.asarray(active))
+
+    def gap(c):
+        act = np.asarray(c.active)
+        assert int(c.split) == 1 and not act[parent] and act[hole].all()
+        y = np.asarray(c.position)
+        others = np.delete(np.arange(nf), hole)
+        d = np.linalg.norm(y[hole][:, None] - y[others][None], axis=-1)
+        m_before = _mass_momentum(x, u, active, nf)[:2]
+        for a, b in zip(m_before, _mass_momentum(y, np.asarray(c.velocity), act, nf)[:2], strict=True):
+            np.testing.assert_allclose(a, b, atol=1e-12)
+        return d.min() / L0
+
+    fluid = np.ones(len(x), bool)
+    lattice = gap(jax.jit(lambda *a: convert(mapping, fluid, *a, park, 8))(*args))
+    clear = gap(jax.jit(lambda *a, t: convert(mapping, fluid, *a, park, 8, t))(*args, t=table))
+    assert lattice < 0.55  # at +-l0/2 two children sit l0/2 from fine particles
+    assert clear > 0.7  # the pattern moved by l0/4 toward the hole's centre
+
+
 def test_conversion_waits_and_says_so_when_no_spare_slot_is_left():
     from mpsjax.multires import convert
 

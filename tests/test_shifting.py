@@ -1,4 +1,4 @@
-"""Particle shifting (mpsjax.shifting) and the eased PND term at the resolution border (issue 5, stage 3)."""
+"""Particle shifting (mpsjax.shifting), the border band and the PND term left out within it (issue 5, stage 3)."""
 
 from pathlib import Path
 
@@ -88,3 +88,34 @@ def test_the_border_band_is_one_at_the_border_and_fades_to_zero_one_coarse_spaci
 def test_border_shifting_without_a_border_is_refused_before_any_compute():
     with pytest.raises(ConfigError, match="shifting.region"):
         load_config(ROOT / "configs" / "hydrostatic.yaml", ["shifting.enabled=true", "shifting.region=border"])
+
+
+@pytest.mark.parametrize("border_pnd", [0.0, 1.0])
+def test_the_pnd_term_is_left_out_within_the_border_band_and_kept_beyond_it(border_pnd):
+    import dataclasses
+
+    from mpsjax.model import build_model
+    from mpsjax.simulate import allocate_neighbors
+    from mpsjax.step import make_substages
+
+    cfg = load_config(ROOT / "configs" / "hydrostatic_multires.yaml", [
+        "particle_spacing=0.02", "tank.length=0.64", "fluid.blocks=[[0, 0, 0.64, 0.32]]", "reference_height=0.32",
+        "multires.fine_region=[-.inf, -.inf, 0.32, .inf]", "time.dt=1e-3", "pressure.source=P-PND-DF",
+        f"multires.border_pnd={border_pnd}", "multires.border_band=2", "probes.pressure=[]",
+        "probes.water_level=[]"])
+    model, state, params = build_model(cfg)
+    st = make_substages(model)
+    nbrs = allocate_neighbors(model, state)
+    pred = st.predict(state, nbrs, params)
+    a = st.prepare(state, pred, nbrs, params)
+    b = st.prepare(state, dataclasses.replace(pred, n_t=pred.n_t * 1.05), nbrs, params)  # 5 % denser at t
+    band = np.asarray(model.search.band(pred.r_star, 2.0))
+    rows = np.asarray(a.unknown)
+    change = np.abs(np.asarray(a.rhs) - np.asarray(b.rhs))
+    inside, beyond = rows & (band == 1.0), rows & (band == 0.0)
+    assert inside.sum() > 50 and beyond.sum() > 50
+    assert np.all(change[beyond] > 0)  # beyond the band the PND term acts as in single resolution
+    if border_pnd == 0.0:
+        np.testing.assert_array_equal(change[inside], 0.0)  # the source does not see n there
+    else:
+        assert np.all(change[inside] > 0)
