@@ -611,8 +611,8 @@ def _merge_split(mapping: BorderMapping, fluid, fine, leave, enter, position, ve
     srcc = jnp.clip(src, 0, n - 1)
     cx = x[srcc][:, None, :] + jnp.asarray(SPLIT_PATTERNS[0], dtype)[None] * lf
     if table is not None:  # a merge alone (or strays waiting to merge) needs no sites: most steps with a branch here
-        cx = jax.lax.cond(jnp.any(ok_s), lambda: _child_sites(mapping, x, srcc, active & fine & ~gone, table),
-                          lambda: cx)
+        cx = jax.lax.cond(jnp.any(ok_s), lambda: _child_sites(mapping, x, srcc, ok_s, active & fine & ~gone,
+                                                              table), lambda: cx)
     cx = cx.reshape(-1, x.shape[1])
     child = jnp.where(jnp.repeat(ok_s, 4), fslot, n)
     split_src = jnp.zeros(n, bool).at[jnp.where(ok_s, src, n)].set(True, mode="drop")
@@ -652,15 +652,17 @@ SPLIT_MOVE_COST = 0.05  # a moved pattern (centre of mass off the parent's) must
 SPLIT_NEAREST = 24  # fine particles nearest the parent that the choice of pattern looks at
 
 
-def _child_sites(mapping: BorderMapping, x: jnp.ndarray, parent: jnp.ndarray, fine_live: jnp.ndarray,
-                 table: MappedTable) -> jnp.ndarray:
-    """(G, 4, d) sites of the children of the splitting coarse particles `parent`: of `SPLIT_PATTERNS`, the one
-    whose nearest fine particle is farthest (a moved one only if clearer by SPLIT_MOVE_COST l0).
+def _child_sites(mapping: BorderMapping, x: jnp.ndarray, parent: jnp.ndarray, valid: jnp.ndarray,
+                 fine_live: jnp.ndarray, table: MappedTable) -> jnp.ndarray:
+    """(G, 4, d) sites of the children of the splitting coarse particles `parent` (where `valid`): of
+    `SPLIT_PATTERNS`, the one whose nearest fine particle is farthest (a moved one only if clearer by
+    SPLIT_MOVE_COST l0).
 
     Four children at fixed +-l0/2 often land on fine particles already there (n/n0 up to 2.5), and the collision
     that parts them is an expansion the PPE answers with a negative pressure over the fine side. The fine
     particles near a parent are read from the map: the fine representatives in its coarse row and their fine
-    rows (each fine particle of the band is within one block of a representative)."""
+    rows (each fine particle of the band is within one block of a representative). The parents are placed one
+    after another, each clear of the children placed before it, so that neighbours' children do not collide."""
     n, lf = x.shape[0], mapping.l_fine
     nf = mapping.n_fine
     row = table.idx[parent]  # (G, Kc): coarse and simplified fine particles
@@ -675,15 +677,21 @@ def _child_sites(mapping: BorderMapping, x: jnp.ndarray, parent: jnp.ndarray, fi
                      cand, n)  # each fine particle once
     centre = x[parent]
     d2 = jnp.where(cand < n, jnp.sum((x[jnp.clip(cand, 0, n - 1)] - centre[:, None]) ** 2, axis=-1), jnp.inf)
-    k = min(SPLIT_NEAREST, cand.shape[1])
-    neg, pos = jax.lax.top_k(-d2, k)
+    _, pos = jax.lax.top_k(-d2, min(SPLIT_NEAREST, cand.shape[1]))
     near = jnp.take_along_axis(cand, pos, axis=1)
     rel = jnp.where((near < n)[..., None], x[jnp.clip(near, 0, n - 1)] - centre[:, None], jnp.inf)  # (G, k, d)
     sites = jnp.asarray(SPLIT_PATTERNS, x.dtype) * lf  # (P, 4, d)
-    gap = jnp.sqrt(jnp.min(jnp.sum((sites[None, :, :, None] - rel[:, None, None]) ** 2, axis=-1), axis=(2, 3)))
-    moved = jnp.asarray(np.any(np.abs(SPLIT_PATTERNS.mean(axis=1)) > 0, axis=1))
-    best = jnp.argmax(gap - jnp.where(moved, SPLIT_MOVE_COST * lf, 0.0)[None], axis=1)
-    return centre[:, None] + sites[best]
+    cost = jnp.where(jnp.asarray(np.any(np.abs(SPLIT_PATTERNS.mean(axis=1)) > 0, axis=1)), SPLIT_MOVE_COST * lf, 0.0)
+    g, d = parent.shape[0], x.shape[1]
+
+    def place(k, chosen):  # one parent after another: each keeps clear of the children placed before it
+        obstacles = jnp.concatenate([rel[k], chosen.reshape(-1, d) - centre[k]])
+        gap = jnp.sqrt(jnp.min(jnp.sum((sites[:, :, None] - obstacles[None, None]) ** 2, axis=-1), axis=(1, 2)))
+        best = sites[jnp.argmax(gap - cost)] + centre[k]
+        return chosen.at[k].set(jnp.where(valid[k], best, jnp.inf))
+
+    chosen = jax.lax.fori_loop(0, g, place, jnp.full((g, 4, d), jnp.inf, x.dtype))
+    return jnp.where(valid[:, None, None], chosen, centre[:, None] + sites[0][None])
 
 
 @jax.tree_util.register_dataclass

@@ -384,6 +384,36 @@ def test_split_children_are_placed_clear_of_the_fine_particles_already_there():
     assert clear > 0.7  # the pattern moved by l0/4 toward the hole's centre
 
 
+def test_neighbouring_splits_place_their_children_clear_of_each_other():
+    from mpsjax.multires import _child_sites, convert
+
+    pos, nf, mapping = _block()
+    x, active = pos.copy(), np.ones(len(pos), bool)
+    park = np.array([-0.5, -0.5])
+    centre = np.array([0.14, 0.15])
+    empty = np.nonzero(np.all(np.abs(pos[:nf] - centre) < [3 * L0, 2 * L0], axis=1))[0]  # a 6 x 4 hole
+    walls, spare = empty[:4], empty[4:]
+    # four fine particles 0.1 l0 beyond the outer children of the two parents' +-l0/2 lattices: each parent alone
+    # would turn and move its pattern toward the other
+    x[walls] = centre + L0 * np.array([[-1.6, -0.5], [-1.6, 0.5], [1.6, -0.5], [1.6, 0.5]])
+    x[spare], active[spare] = park, False
+    pa, pb = len(x) - 1, len(x) - 2  # two coarse particles 2 l0 apart that entered the box
+    x[pa], x[pb] = centre - [L0, 0.0], centre + [L0, 0.0]
+    table = mapping.allocate(jnp.asarray(x), active=jnp.asarray(active))
+    c = jax.jit(lambda *a, t: convert(mapping, np.ones(len(x), bool), *a, park, 8, t))(
+        jnp.asarray(x), jnp.zeros_like(jnp.asarray(x)), jnp.zeros(len(x)), None, jnp.asarray(active), t=table)
+    assert int(c.split) == 2
+    y, act = np.asarray(c.position), np.asarray(c.active)
+    children = y[spare[act[spare]]]
+    assert len(children) == 8
+    d = np.linalg.norm(children[:, None] - children[None], axis=-1) + np.eye(8)
+    assert d.min() > 0.5 * L0
+    fine_live = jnp.asarray(active & (np.arange(len(x)) < nf))
+    sites = jax.jit(lambda v: _child_sites(mapping, jnp.asarray(x), jnp.asarray([pa, pb]), v, fine_live, table))
+    a, b = np.asarray(sites(jnp.asarray([True, False])))[0], np.asarray(sites(jnp.asarray([False, True])))[1]
+    assert np.linalg.norm(a[:, None] - b[None], axis=-1).min() < 0.2 * L0  # chosen alone, they would collide
+
+
 def test_conversion_waits_and_says_so_when_no_spare_slot_is_left():
     from mpsjax.multires import convert
 
