@@ -80,6 +80,10 @@ def main(argv: list[str] | None = None) -> dict:
         out.update(converted=int(d["converted"].sum()), wall_s=wall, reallocations=res.reallocations,
                    n_slots=res.model.n_particles,
                    ppe_iterations_mean=float(d["ppe_iterations"].mean()))
+    elif (args.out / "multires_hydrostatic.json").exists():  # --rescore keeps what only the run knew
+        old = json.loads((args.out / "multires_hydrostatic.json").read_text())
+        out.update({k: old[k] for k in ("converted", "wall_s", "reallocations", "n_slots", "ppe_iterations_mean")
+                    if k in old})
     (args.out / "multires_hydrostatic.json").write_text(json.dumps(out, indent=2))
     plot(t, bottom, rgh, times, vol, args.out / "multires_hydrostatic.png")
     json.dump(out, sys.stdout, indent=2)
@@ -98,12 +102,13 @@ def _stable_until(t: np.ndarray, bottom: dict, rgh: float, band: float, settle: 
 
 
 def _excursions(t: np.ndarray, bottom: dict, rgh: float, settle: float = 0.2) -> dict:
-    """Steps after the start-up transient at which either bottom probe is off rho g H by more than 5 % and 10 %,
+    """Steps after the start-up transient at which either bottom probe is off rho g H by more than 2, 5 and 10 %,
     and the extremes of p / rho g H over them: the one-step dips the means hide."""
     late = t > settle
     ratio = np.stack([v[late] / rgh for v in bottom.values()])
     off = np.abs(ratio - 1.0)
-    return {"steps_after_settle": int(late.sum()), "steps_beyond_5pct": int(np.sum(np.any(off > 0.05, axis=0))),
+    return {"steps_after_settle": int(late.sum()), "steps_beyond_2pct": int(np.sum(np.any(off > 0.02, axis=0))),
+            "steps_beyond_5pct": int(np.sum(np.any(off > 0.05, axis=0))),
             "steps_beyond_10pct": int(np.sum(np.any(off > 0.10, axis=0))),
             "min_over_rho_g_H": float(ratio.min()), "max_over_rho_g_H": float(ratio.max())}
 

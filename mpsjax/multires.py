@@ -649,12 +649,29 @@ def _split_patterns() -> np.ndarray:
 
 SPLIT_PATTERNS = _split_patterns()
 SPLIT_MOVE_COST = 0.05  # a moved pattern (centre of mass off the parent's) must clear by this much more, fine l0
-SPLIT_NEAREST = 24  # fine particles nearest the parent that the choice of pattern looks at
+SPLIT_REPS = 12  # fine representatives nearest the parent whose fine rows the choice of pattern reads
+SPLIT_FEW = 8  # at most this many splits in a step: the placement runs over that many parents, not all slots
 
 
 def _child_sites(mapping: BorderMapping, x: jnp.ndarray, parent: jnp.ndarray, valid: jnp.ndarray,
                  fine_live: jnp.ndarray, table: MappedTable) -> jnp.ndarray:
-    """(G, 4, d) sites of the children of the splitting coarse particles `parent` (where `valid`): of
+    """`_place_children` over the first SPLIT_FEW parents only when no more are valid (most steps with a split)."""
+    g = parent.shape[0]
+    if g <= SPLIT_FEW:
+        return _place_children(mapping, x, parent, valid, fine_live, table)
+    lattice = x[parent][:, None] + jnp.asarray(SPLIT_PATTERNS[0], x.dtype)[None] * mapping.l_fine
+
+    def few():
+        head = _place_children(mapping, x, parent[:SPLIT_FEW], valid[:SPLIT_FEW], fine_live, table)
+        return jnp.concatenate([head, lattice[SPLIT_FEW:]])
+
+    return jax.lax.cond(jnp.sum(valid) <= SPLIT_FEW, few,
+                        lambda: _place_children(mapping, x, parent, valid, fine_live, table))
+
+
+def _place_children(mapping: BorderMapping, x: jnp.ndarray, parent: jnp.ndarray, valid: jnp.ndarray,
+                    fine_live: jnp.ndarray, table: MappedTable) -> jnp.ndarray:
+    """(G, 4, d) sites of the children of the splitting coarse particles `parent` (where `valid`, a prefix): of
     `SPLIT_PATTERNS`, the one whose nearest fine particle is farthest (a moved one only if clearer by
     SPLIT_MOVE_COST l0).
 
@@ -663,34 +680,34 @@ def _child_sites(mapping: BorderMapping, x: jnp.ndarray, parent: jnp.ndarray, va
     particles near a parent are read from the map: the fine representatives in its coarse row and their fine
     rows (each fine particle of the band is within one block of a representative). The parents are placed one
     after another, each clear of the children placed before it, so that neighbours' children do not collide."""
-    n, lf = x.shape[0], mapping.l_fine
-    nf = mapping.n_fine
-    row = table.idx[parent]  # (G, Kc): coarse and simplified fine particles
-    reps = jnp.where((row < nf), row, n)
-    reps = jnp.where(fine_live[jnp.clip(reps, 0, n - 1)] & (reps < n), reps, n)
-    two_hop = jnp.where(reps[:, :, None] < n, table.idx[jnp.clip(reps, 0, n - 1)], n)  # (G, Kc, Kf)
-    cand = jnp.concatenate([reps, two_hop.reshape(reps.shape[0], -1)], axis=1)
-    cand = jnp.where(cand < nf, cand, n)
-    cand = jnp.where(fine_live[jnp.clip(cand, 0, n - 1)], cand, n)
-    cand = jnp.sort(cand, axis=1)
-    cand = jnp.where(jnp.concatenate([jnp.ones_like(cand[:, :1], bool), cand[:, 1:] != cand[:, :-1]], axis=1),
-                     cand, n)  # each fine particle once
+    n, lf, nf, d = x.shape[0], mapping.l_fine, mapping.n_fine, x.shape[1]
     centre = x[parent]
-    d2 = jnp.where(cand < n, jnp.sum((x[jnp.clip(cand, 0, n - 1)] - centre[:, None]) ** 2, axis=-1), jnp.inf)
-    _, pos = jax.lax.top_k(-d2, min(SPLIT_NEAREST, cand.shape[1]))
-    near = jnp.take_along_axis(cand, pos, axis=1)
-    rel = jnp.where((near < n)[..., None], x[jnp.clip(near, 0, n - 1)] - centre[:, None], jnp.inf)  # (G, k, d)
+    row = table.idx[parent]  # (G, Kc): coarse and simplified fine particles
+    reps = jnp.where((row < nf) & fine_live[jnp.clip(row, 0, n - 1)], row, n)
+    d2 = jnp.where(reps < n, jnp.sum((x[jnp.clip(reps, 0, n - 1)] - centre[:, None]) ** 2, axis=-1), jnp.inf)
+    _, pos = jax.lax.top_k(-d2, min(SPLIT_REPS, reps.shape[1]))  # the representatives nearest the parent
+    reps = jnp.take_along_axis(reps, pos, axis=1)
+    two_hop = table.idx[jnp.clip(reps, 0, n - 1)]  # (G, R, Kf): their fine rows (duplicates do no harm to a min)
+    cand = jnp.concatenate([reps, jnp.where(reps[:, :, None] < n, two_hop, n).reshape(reps.shape[0], -1)], axis=1)
+    cand = jnp.where((cand < nf) & fine_live[jnp.clip(cand, 0, n - 1)], cand, n)
+    rel = jnp.where((cand < n)[..., None], x[jnp.clip(cand, 0, n - 1)] - centre[:, None], jnp.inf)  # (G, C, d)
     sites = jnp.asarray(SPLIT_PATTERNS, x.dtype) * lf  # (P, 4, d)
+
+    def gap2(a, b):  # (P, 4, d) sites against (..., M, d) points -> (..., P) squared distance of the nearest pair
+        # component by component: XLA's CPU code for a minor axis of size d is several times slower
+        s2 = sum((a[:, :, None, i] - b[..., None, None, :, i]) ** 2 for i in range(d))
+        return jnp.min(s2, axis=(-2, -1))
+
+    fine_gap2 = gap2(sites, rel)  # (G, P)
     cost = jnp.where(jnp.asarray(np.any(np.abs(SPLIT_PATTERNS.mean(axis=1)) > 0, axis=1)), SPLIT_MOVE_COST * lf, 0.0)
-    g, d = parent.shape[0], x.shape[1]
+    g = parent.shape[0]
 
     def place(k, chosen):  # one parent after another: each keeps clear of the children placed before it
-        obstacles = jnp.concatenate([rel[k], chosen.reshape(-1, d) - centre[k]])
-        gap = jnp.sqrt(jnp.min(jnp.sum((sites[:, :, None] - obstacles[None, None]) ** 2, axis=-1), axis=(1, 2)))
-        best = sites[jnp.argmax(gap - cost)] + centre[k]
-        return chosen.at[k].set(jnp.where(valid[k], best, jnp.inf))
+        gap = jnp.sqrt(jnp.minimum(fine_gap2[k], gap2(sites, chosen.reshape(-1, d) - centre[k])))
+        return chosen.at[k].set(sites[jnp.argmax(gap - cost)] + centre[k])
 
-    chosen = jax.lax.fori_loop(0, g, place, jnp.full((g, 4, d), jnp.inf, x.dtype))
+    # the valid parents come first (`convert` takes them in slot order): the loop runs over them only
+    chosen = jax.lax.fori_loop(0, jnp.sum(valid), place, jnp.full((g, 4, d), jnp.inf, x.dtype))
     return jnp.where(valid[:, None, None], chosen, centre[:, None] + sites[0][None])
 
 

@@ -409,8 +409,8 @@ def test_neighbouring_splits_place_their_children_clear_of_each_other():
     d = np.linalg.norm(children[:, None] - children[None], axis=-1) + np.eye(8)
     assert d.min() > 0.5 * L0
     fine_live = jnp.asarray(active & (np.arange(len(x)) < nf))
-    sites = jax.jit(lambda v: _child_sites(mapping, jnp.asarray(x), jnp.asarray([pa, pb]), v, fine_live, table))
-    a, b = np.asarray(sites(jnp.asarray([True, False])))[0], np.asarray(sites(jnp.asarray([False, True])))[1]
+    sites = jax.jit(lambda p: _child_sites(mapping, jnp.asarray(x), p, jnp.ones(1, bool), fine_live, table))
+    a, b = np.asarray(sites(jnp.asarray([pa])))[0], np.asarray(sites(jnp.asarray([pb])))[0]
     assert np.linalg.norm(a[:, None] - b[None], axis=-1).min() < 0.2 * L0  # chosen alone, they would collide
 
 
