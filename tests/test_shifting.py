@@ -106,9 +106,10 @@ def test_the_pnd_term_is_left_out_within_the_border_band_and_kept_beyond_it(bord
     model, state, params = build_model(cfg)
     st = make_substages(model)
     nbrs = allocate_neighbors(model, state)
-    pred = st.predict(state, nbrs, params)
-    a = st.prepare(state, pred, nbrs, params)
-    b = st.prepare(state, dataclasses.replace(pred, n_t=pred.n_t * 1.05), nbrs, params)  # 5 % denser at t
+    pred = jax.jit(st.predict)(state, nbrs, params)
+    prepare = jax.jit(st.prepare)  # one compile for both calls (op by op, each took half a minute)
+    a = prepare(state, pred, nbrs, params)
+    b = prepare(state, dataclasses.replace(pred, n_t=pred.n_t * 1.05), nbrs, params)  # 5 % denser at t
     band = np.asarray(model.search.band(pred.r_star, 2.0))
     rows = np.asarray(a.unknown)
     change = np.abs(np.asarray(a.rhs) - np.asarray(b.rhs))
