@@ -127,24 +127,14 @@ def solve(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: float, ma
     return p, _info(system, f, p, iters, tol)
 
 
-def _reorthogonalize(basis, w, h):
-    """A second classical Gram-Schmidt pass of w against `basis`, its coefficients added to h."""
-    h2 = basis @ w
-    return w - h2 @ basis, h + h2
-
-
 def _fgmres_cycle(matvec, precondition, x, r, beta, thresh, restart: int, limit):
     """One cycle of right-preconditioned (flexible) GMRES from x with residual r, |r| = beta > 0, at most
     min(restart, limit) Arnoldi steps.
 
-    Arnoldi on K M by classical Gram-Schmidt, done again only where the first pass cancelled most of the vector
-    (||w|| below ||K z|| / sqrt 2, the Daniel-Gragg-Kaufman-Stewart test); the Hessenberg matrix reduced by Givens
-    rotations as it grows, so |g_{k+1}| is the residual of the k-th iterate; with right preconditioning that is
-    the true ||b - K x||, and the cycle stops as soon as it meets `thresh`. Z = M V is kept (one V-cycle per
-    step, none at the end). The newest basis vector rides in the loop state and the rows are written with
-    `dynamic_update_index_in_dim`: reading it back out of the basis made XLA copy the whole basis at every step,
-    and `.at[k].set` selects over the whole array (README, Performance, change 37). Returns the new x and the
-    number of Arnoldi steps taken.
+    Arnoldi on K M by classical Gram-Schmidt done twice, the Hessenberg matrix reduced by Givens rotations as it
+    grows, so |g_{k+1}| is the residual of the k-th iterate; with right preconditioning that is the true
+    ||b - K x||, and the cycle stops as soon as it meets `thresh`. Z = M V is kept (one V-cycle per step, none
+    at the end). Returns the new x and the number of Arnoldi steps taken.
     """
     m, dtype = restart, r.dtype
     basis = jnp.zeros((m + 1,) + r.shape, dtype).at[0].set(r / beta)
@@ -158,17 +148,16 @@ def _fgmres_cycle(matvec, precondition, x, r, beta, thresh, restart: int, limit)
         return (k < m) & (k < limit) & (err > thresh)
 
     def body(c):
-        k, _, basis, search, tri, rot, g, v = c
-        z = precondition(v)
+        k, _, basis, search, tri, rot, g = c
+        z = precondition(basis[k])
         w = matvec(z)
         h = basis @ w  # rows past k are zero
-        w1 = w - h @ basis
-        norm1 = jnp.vdot(w1, w1)
-        w, h = jax.lax.cond(2.0 * norm1 < jnp.vdot(w, w), lambda a: _reorthogonalize(basis, *a), lambda a: a,
-                            (w1, h))
+        w = w - h @ basis
+        h2 = basis @ w
+        w = w - h2 @ basis
+        h = h + h2
         hn = jnp.sqrt(jnp.vdot(w, w))
-        v = w / jnp.where(hn > 0, hn, 1.0)
-        basis = jax.lax.dynamic_update_index_in_dim(basis, v, k + 1, 0)
+        basis = basis.at[k + 1].set(w / jnp.where(hn > 0, hn, 1.0))
         h = h.at[k + 1].set(hn)
 
         def rotate(i, h):
@@ -181,11 +170,9 @@ def _fgmres_cycle(matvec, precondition, x, r, beta, thresh, restart: int, limit)
         rot = rot.at[k].set(jnp.stack([cs, sn]))
         tri = tri.at[:, k].set(h[:m].at[k].set(d).at[k + 1].set(0.0))  # k + 1 = m: dropped
         g = g.at[k + 1].set(-sn * g[k]).at[k].set(cs * g[k])
-        search = jax.lax.dynamic_update_index_in_dim(search, z, k, 0)
-        return k + 1, jnp.abs(g[k + 1]), basis, search, tri, rot, g, v
+        return k + 1, jnp.abs(g[k + 1]), basis, search.at[k].set(z), tri, rot, g
 
-    k, _, _, search, tri, _, g, _ = jax.lax.while_loop(cond, body, (jnp.asarray(0), beta, basis, search, tri, rot, g,
-                                                                    r / beta))
+    k, _, _, search, tri, _, g = jax.lax.while_loop(cond, body, (jnp.asarray(0), beta, basis, search, tri, rot, g))
     used = jnp.arange(m) < k
     tri = jnp.where(used[:, None] & used[None, :], tri, jnp.eye(m, dtype=dtype))  # unused steps: identity
     y = jax.scipy.linalg.solve_triangular(tri, jnp.where(used, g[:m], 0.0), lower=False)
