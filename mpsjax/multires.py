@@ -609,7 +609,7 @@ def _merge_split(mapping: BorderMapping, fluid, fine, leave, enter, position, ve
     n_split = jnp.minimum(jnp.sum(enter), jnp.sum(free_f) // 4)
     ok_s = (jnp.arange(g) < n_split) & (src < n)
     srcc = jnp.clip(src, 0, n - 1)
-    cx = x[srcc][:, None, :] + jnp.asarray(SPLIT_PATTERNS[0], dtype)[None] * lf
+    cx = _lattice_children(x[srcc], lf)
     if table is not None:  # a merge alone (or strays waiting to merge) needs no sites: most steps with a branch here
         cx = jax.lax.cond(jnp.any(ok_s), lambda: _child_sites(mapping, x, srcc, ok_s, active & fine & ~gone,
                                                               table), lambda: cx)
@@ -653,13 +653,19 @@ SPLIT_REPS = 12  # fine representatives nearest the parent whose fine rows the c
 SPLIT_FEW = 8  # at most this many splits in a step: the placement runs over that many parents, not all slots
 
 
+def _lattice_children(centre: jnp.ndarray, l_fine: float) -> jnp.ndarray:
+    """(G, 4, d) the four children of each parent at `centre` on the plain 2x2 lattice, +-l0/2 along each axis
+    (`split: lattice`, and the parents that `_place_children` does not place)."""
+    return centre[:, None] + jnp.asarray(SPLIT_PATTERNS[0], centre.dtype)[None] * l_fine
+
+
 def _child_sites(mapping: BorderMapping, x: jnp.ndarray, parent: jnp.ndarray, valid: jnp.ndarray,
                  fine_live: jnp.ndarray, table: MappedTable) -> jnp.ndarray:
     """`_place_children` over the first SPLIT_FEW parents only when no more are valid (most steps with a split)."""
     g = parent.shape[0]
     if g <= SPLIT_FEW:
         return _place_children(mapping, x, parent, valid, fine_live, table)
-    lattice = x[parent][:, None] + jnp.asarray(SPLIT_PATTERNS[0], x.dtype)[None] * mapping.l_fine
+    lattice = _lattice_children(x[parent], mapping.l_fine)
 
     def few():
         head = _place_children(mapping, x, parent[:SPLIT_FEW], valid[:SPLIT_FEW], fine_live, table)
@@ -708,7 +714,7 @@ def _place_children(mapping: BorderMapping, x: jnp.ndarray, parent: jnp.ndarray,
 
     # the valid parents come first (`convert` takes them in slot order): the loop runs over them only
     chosen = jax.lax.fori_loop(0, jnp.sum(valid), place, jnp.full((g, 4, d), jnp.inf, x.dtype))
-    return jnp.where(valid[:, None, None], chosen, centre[:, None] + sites[0][None])
+    return jnp.where(valid[:, None, None], chosen, _lattice_children(centre, lf))
 
 
 @jax.tree_util.register_dataclass
