@@ -7,8 +7,9 @@ overrides (--after-set), interleaved, from the same flowing state.
     python benchmarks/ab_revision.py --before-attr neighbors.row_counts=table_build:_cumsum --l0 0.005
 
 The module at REV (`git show REV:mpsjax/MODULE.py`) is loaded under its own name and swapped into every mpsjax
-module that refers to it, or to a function imported from it, while variant "before" is traced; the module-level
-functions the step calls at trace time then come from REV. Both variants run `--steps` steps from the state at
+module that refers to it, or to a function imported from it, while variant "before" is traced, and the methods of
+its classes are swapped on the classes themselves; the module-level functions and the methods the step calls at
+trace time then come from REV. Both variants run `--steps` steps from the state at
 `--warm` s (run with the working tree), alternating for `--rounds` rounds, compile excluded; prints ms per step of
 each, their ratio, and the largest pressure and position difference between the variants after the first round (0
 when the change keeps the arithmetic). A multigrid hierarchy kept in the state is replaced, for each variant, by
@@ -54,9 +55,14 @@ def load_revision(rev: str, module: str):
     return mod
 
 
+_MISSING = object()
+
+
 def swapped(module: str, replacement):
-    """Context: every loaded mpsjax module's attribute `module` (the imported module) set to `replacement`, and
-    every name imported from it (`from mpsjax.MODULE import f`) set to the replacement's `f`."""
+    """Context: every loaded mpsjax module's attribute `module` (the imported module) set to `replacement`, every
+    name imported from it (`from mpsjax.MODULE import f`) set to the replacement's `f`, and the methods of every
+    class of the module set to those of the replacement's class of that name (the model's objects keep their
+    class, so its methods must change in place)."""
     current = sys.modules[f"mpsjax.{module}"]
 
     class _Swap:
@@ -73,12 +79,28 @@ def swapped(module: str, replacement):
                         self.patched.append((m, attr, value, getattr(replacement, attr)))
             if not self.patched:
                 raise SystemExit(f"no mpsjax module imports mpsjax.{module} or a name from it; nothing to swap")
+            # the model holds instances of the current classes: their methods are swapped on the class itself
+            self.methods = []
+            for attr, cls in list(vars(current).items()):
+                old_cls = getattr(replacement, attr, None)
+                if not (inspect.isclass(cls) and cls.__module__ == current.__name__ and inspect.isclass(old_cls)):
+                    continue
+                for name, value in list(vars(old_cls).items()):
+                    if inspect.isfunction(value) or isinstance(value, (staticmethod, classmethod, property)):
+                        self.methods.append((cls, name, cls.__dict__.get(name, _MISSING), value))
             for m, attr, _, new in self.patched:
                 setattr(m, attr, new)
+            for cls, name, _, new in self.methods:
+                setattr(cls, name, new)
 
         def __exit__(self, *exc):
             for m, attr, old, _ in self.patched:
                 setattr(m, attr, old)
+            for cls, name, old, _ in self.methods:
+                if old is _MISSING:
+                    delattr(cls, name)
+                else:
+                    setattr(cls, name, old)
 
     return _Swap()
 

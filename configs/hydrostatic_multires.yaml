@@ -33,6 +33,7 @@ multires:
   gmres: fgmres                # fgmres: right-preconditioned, stops at the step that meets the tolerance | jax: jax.scipy.sparse.linalg.gmres cycles
   keep_map: true               # keep the border map while particles moved < skin/2 (false: rebuild every step)
   blend: 1.0                   # a map rebuild's PND jump enters the source over blend x 2 l0/c_s (0: at once)
+  cover_strays: false          # true: fictitious neighbours around every fine particle out of the box, not only in the band
   split: clear                 # a coarse particle entering the fine box: its 4 children in the 2x2 pattern clearest of the fine ones there (lattice: at +-l0/2)
   border_pnd: 0.0              # factor on the PND term of the source within border_band (1: as elsewhere; 0: the map's PND is not corrected)
   border_band: 3.0             # half-width of the border band, coarse spacings (fades out over one more)

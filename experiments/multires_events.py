@@ -8,7 +8,9 @@ events differ slightly from `mpsjax run`) and reports every step at which the fi
 than `--jump` x rho g H (reference_height) in one step: whether the border map was rebuilt at that step, how many
 particles changed resolution, and the submerged fluid particle with the lowest n/n0 (more than 2 l0 from every
 wall and 10 % of H under the surface level), with its PND split into real fine, real coarse and fictitious
-neighbours, whether it is a simplified (block representative) particle, and its pressure. Writes
+neighbours, whether it is a simplified (block representative) particle, and its pressure; and the particle with the
+largest PND jump still being blended in (`pnd_offset`), how far out of the fine box and with how many fictitious
+neighbours. Writes
 DIR/multires_events.json with --out.
 """
 
@@ -87,12 +89,25 @@ def main(argv: list[str] | None = None) -> dict:
                   "particle": i, "x": float(x[i, 0]), "y": float(x[i, 1]), "resolution": "fine" if i < nf else "coarse",
                   "simplified": bool(np.asarray(nbrs.simplified)[i]), "pnd": float(nd[i]), "pressure": float(p[i]),
                   **{k: float(w[i][v].sum()) for k, v in parts.items()}}}
+        off = np.where(live, np.abs(np.asarray(nbrs.pnd_offset)), 0.0) / n0
+        k = int(np.argmax(off))
+        row_k = np.asarray(nbrs.idx)[k]
+        out = np.sqrt(np.sum(np.maximum(np.maximum(model.search.lo - x[k], x[k] - model.search.hi), 0.0) ** 2))
+        ev["largest_offset"] = {"particle": k, "x": float(x[k, 0]), "y": float(x[k, 1]),
+                                "resolution": "fine" if k < nf else "coarse",
+                                "offset": float(np.asarray(nbrs.pnd_offset)[k] / n0), "pnd": float(nd[k]),
+                                "pressure": float(p[k]), "out_of_box_fine_spacings": float(out / cfg.particle_spacing),
+                                "fictitious_neighbours": int(np.sum((row_k >= n)
+                                                                    & (row_k < n + nbrs.parents.shape[0])))}
         events.append(ev)
-        lo = ev["lowest"]
+        lo, lg = ev["lowest"], ev["largest_offset"]
         print(f"t {ev['time']:.4f} s: probe {probe:.3f} rho g H, map {'rebuilt' if ev['map_rebuilt'] else 'kept'}, "
               f"{ev['converted']} converted; lowest n/n0 {lo['pnd']:.3f} ({lo['resolution']}"
               f"{', simplified' if lo['simplified'] else ''}) at ({lo['x']:.4f}, {lo['y']:.4f}) = fine {lo['fine']:.3f}"
-              f" + coarse {lo['coarse']:.3f} + fictitious {lo['fictitious']:.3f}, P {lo['pressure']:.0f} Pa")
+              f" + coarse {lo['coarse']:.3f} + fictitious {lo['fictitious']:.3f}, P {lo['pressure']:.0f} Pa; largest "
+              f"blended PND jump {lg['offset']:+.3f} n0 ({lg['resolution']}, {lg['out_of_box_fine_spacings']:.1f} fine "
+              f"spacings out of the box, {lg['fictitious_neighbours']} fictitious neighbours, n/n0 {lg['pnd']:.3f}, "
+              f"P {lg['pressure']:.0f} Pa)", flush=True)
     result = {"config": args.config, "set": args.set, "end": args.end, "jump": args.jump, "events": events}
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)

@@ -8,7 +8,10 @@ into DIR/run/result.h5; `--rescore` only re-reads an existing one. Bottom pressu
 the second half of the run, over rho g H (H = reference_height); `left_5pct_at_s` / `left_10pct_at_s`: the
 first time after 0.2 s that a bottom probe leaves rho g H +- 5 % / 10 %. Fluid volume: sum of (each particle's
 l0)^2 over the fluid particles of every snapshot. RMS fluid speed per snapshot within 6 fine spacings of the border
-(x = fine_region x1) and beyond 12. Writes DIR/multires_hydrostatic.json and DIR/multires_hydrostatic.png.
+(x = fine_region x1) and beyond 12. Strays (multiresolution): fine fluid particles out of the fine box in each
+snapshot, those more than 6 fine spacings out, and those more than 2 out with P = 0 below the top 3 spacings
+(free surface inside the water); their last and largest counts. Writes DIR/multires_hydrostatic.json and
+DIR/multires_hydrostatic.png.
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ def main(argv: list[str] | None = None) -> dict:
         bottom = {k: f[f"probes/{k}/value"][:] for k in ("bottom_fine", "bottom_coarse")}
         levels = {k: f[f"probes/{k}/value"][:] for k in ("level_fine", "level_coarse")}
         vol, times, rms_near, rms_far = [], [], [], []
+        strays = {"fine_out": [], "fine_out_beyond_6": [], "fine_out_zero_pressure": []}
         border = cfg.multires.fine_region[2] if cfg.multires.enabled else 0.5 * cfg.tank.length
         for name in sorted(f["snapshots"]):
             g = f["snapshots"][name]
@@ -61,6 +65,15 @@ def main(argv: list[str] | None = None) -> dict:
             near, far = fluid & (dist < 6 * cfg.particle_spacing), fluid & (dist > 12 * cfg.particle_spacing)
             rms_near.append(float(np.sqrt(speed2[near].mean())) if near.any() else 0.0)
             rms_far.append(float(np.sqrt(speed2[far].mean())) if far.any() else 0.0)
+            if cfg.multires.enabled:  # fine particles out of the fine box (waiting to merge, or alone)
+                x, lf = g["position"][:], cfg.particle_spacing
+                box = np.asarray(cfg.multires.fine_region, float)
+                out = np.sqrt(np.sum(np.maximum(np.maximum(box[:2] - x, x - box[2:]), 0.0) ** 2, axis=1)) / lf
+                fine_out = fluid & (spacing < 1.5 * lf) & (out > 0) & (x[:, 1] < cfg.tank.height)  # not parked
+                strays["fine_out"].append(int(fine_out.sum()))
+                strays["fine_out_beyond_6"].append(int(np.sum(fine_out & (out > 6))))
+                strays["fine_out_zero_pressure"].append(int(np.sum(fine_out & (out > 2) & (g["pressure"][:] <= 0)
+                                                                   & (x[:, 1] < cfg.reference_height - 3 * lf))))
         ms = f["diagnostics/max_speed"][:]
     depth = cfg.reference_height  # H, the still-water depth
     rgh = cfg.fluid.density * cfg.fluid.gravity * depth
@@ -75,6 +88,8 @@ def main(argv: list[str] | None = None) -> dict:
            "max_speed": float(ms.max()), "max_speed_late": float(ms[late].max()),
            "volume_change": float(vol[-1] / vol[0] - 1), "volume_max_change": float(np.max(np.abs(
                np.array(vol) / vol[0] - 1))),
+           **{f"{k}_final": v[-1] for k, v in strays.items() if v},
+           **{f"{k}_max": max(v) for k, v in strays.items() if v},
            "snapshot_times": times, "rms_speed_near_border": rms_near, "rms_speed_far_from_border": rms_far}
     if res is not None:
         out.update(converted=int(d["converted"].sum()), wall_s=wall, reallocations=res.reallocations,

@@ -164,6 +164,9 @@ class MultiresConfig:
     gmres: str = _spec("fgmres", choices=("fgmres", "jax"),
                        doc="fgmres: right-preconditioned, stops at the Arnoldi step that meets the tolerance; "
                            "jax: jax.scipy.sparse.linalg.gmres cycles, counted in whole restart cycles")
+    cover_strays: bool = _spec(False, doc="fictitious neighbours around every fine particle more than l0/2 out of "
+                                          "the fine box, not only within the band (a lone stray deep in the coarse "
+                                          "side otherwise has n ~ n0/3 and P = 0 inside the water)")
     keep_map: bool = _spec(True, doc="keep the border map while particles moved less than half the skin, as a "
                                      "neighbour table (false: rebuild it at every step, as before 2026-12-14)")
     blend: float = _spec(1.0, lo=0.0, hi=100.0, doc="time over which the jump a map rebuild makes in a particle's "

@@ -132,7 +132,7 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
         search = BorderMapping.create(lower, upper, lo, hi, l0, n_fine, len(kind), re_max=k.re_lap,
                                       skin=cfg.neighbors.skin, capacity_multiplier=cfg.neighbors.capacity_multiplier,
                                       keep=mr.keep_map, re_near=None if near_cutoff is None else near_cutoff / l0,
-                                      backend=cfg.neighbors.backend)
+                                      backend=cfg.neighbors.backend, cover_strays=mr.cover_strays)
         scale = search.scale
     else:
         search = NeighborSearch.create(lower, upper, cutoff=c_lap.re, skin=cfg.neighbors.skin * l0,

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 from dataclasses import dataclass
 
 import jax
@@ -57,6 +58,8 @@ STICKY_SIMPLIFY = 0.75  # a new representative must be nearer its block node by 
 FADE = (0.4, 0.8)  # a fictitious particle fades out as a real fine particle comes this close (l_fine)
 CORE = (0.2, 0.4)  # ... and is gone, whatever its share, once one is this close (the kernel grows as 1/r)
 STRAY_PRIORITY = 16.0  # a strayed representative's head start, in l_fine^2: more than any squared distance to a node
+STRAYS = 32  # fine particles out of the box that the band reaches around (the farthest out, `_near_strays`)
+STRAY_ROOM = 4  # room in the band, at allocate, for this many more strays than it finds
 STICKY_EDGE = 0.15  # an edge of the last map counts this fraction shorter (keeps a diagonal until it is clearly long)
 
 
@@ -133,12 +136,13 @@ class BorderMapping:
     skin: float  # extra radius of the fine rows, m (coarse rows: twice); the map is kept while moves < skin/2
     keep: bool = True  # keep the map between rebuilds (False: rebuild at every step)
     radius_near: float | None = None  # fine rows' near-table radius (+ skin), m (coarse rows: twice); None: none
+    cover_strays: bool = False  # the band also reaches around fine particles out of the box (`_near_strays`)
 
     @classmethod
     def create(cls, lower: np.ndarray, upper: np.ndarray, lo: np.ndarray, hi: np.ndarray, l_fine: float,
                n_fine: int, n_particles: int, re_max: float, skin: float,
                capacity_multiplier: float, keep: bool = True, re_near: float | None = None,
-               backend: str = "strips") -> BorderMapping:
+               backend: str = "strips", cover_strays: bool = False) -> BorderMapping:
         """`re_max`, `skin` and `re_near` (radius of the near table, None for none) in fine spacings; the coarse
         rows use twice each. `backend`: "strips" (column strips) or "cells" (3^d cells), as `neighbors.backend`."""
         if backend not in ("strips", "cells"):
@@ -155,7 +159,8 @@ class BorderMapping:
                    band_fine=rc + lc, band_coarse=rf + lc, grid_fine=grid.over(box, rf),
                    grid_coarse=grid.over(box, rc), capacity_multiplier=capacity_multiplier,
                    cutoff=re_max * 2 * l_fine, skin=skin * l_fine, keep=keep,
-                   radius_near=None if re_near is None or re_near >= re_max else (re_near + skin) * l_fine)
+                   radius_near=None if re_near is None or re_near >= re_max else (re_near + skin) * l_fine,
+                   cover_strays=cover_strays)
 
     @property
     def level(self) -> np.ndarray:
@@ -230,9 +235,10 @@ class BorderMapping:
         phys = x + jnp.asarray(self.origin, x.dtype)
         dist, depth = _box_distances(phys, jnp.asarray(self.lo, x.dtype), jnp.asarray(self.hi, x.dtype))
         coarse = jnp.arange(n) >= self.n_fine
-        band = coarse & (dist < self.band_coarse)
-        if active is not None:
-            band = band & active
+        act = jnp.ones(n, bool) if active is None else active
+        band = coarse & act & (dist < self.band_coarse)
+        if self.cover_strays:
+            band = band | (coarse & act & self._near_strays(phys, dist, ~coarse & act))
         reference = band | (simplified & (depth < EDGE * lc))
         (rows,) = jnp.nonzero(band, size=band_cap, fill_value=n)
         band_over = jnp.sum(band) > band_cap
@@ -300,6 +306,30 @@ class BorderMapping:
         parents = jnp.where(used[:, None], parents, 0)
         return parents, used, band_over | (jnp.sum(flat) > fict_cap)
 
+    def _near_strays(self, phys: jnp.ndarray, dist: jnp.ndarray, fine: jnp.ndarray) -> jnp.ndarray:
+        """(N,) bool: within reach of a `fine` particle out of the box (by `dist`) farther than the band covers.
+
+        The band's coarse particles (within band_coarse of the box) make the fictitious particles of the fine rows
+        that reach across the border; a fine particle more than l0/2 out (waiting to merge, or alone, which may
+        never merge) reaches coarse particles beyond them. Its row would list coarse particles only (n ~ n0/3:
+        free surface, P = 0, inside the water), so the coarse particles within its table radius plus half an
+        edge join the band, and it gets fictitious neighbours wherever it is. The STRAYS farthest out only: a
+        loop over them, not an (N, STRAYS) array."""
+        n, lf = phys.shape[0], self.l_fine
+        far = fine & (dist > 0.5 * lf)
+        key, who = jax.lax.top_k(jnp.where(far, dist, -jnp.inf), min(STRAYS, n))
+        count = jnp.sum(key > 0)
+        reach2 = (self.radius_fine + 0.5 * EDGE * 2 * lf) ** 2
+
+        def near(_):
+            def one(k, hit):
+                d2 = component_sum((phys - phys[who[k]]).T ** 2)
+                return hit | (d2 < reach2)
+
+            return jax.lax.fori_loop(0, count, one, jnp.zeros(n, bool))
+
+        return jax.lax.cond(count > 0, near, lambda _: jnp.zeros(n, bool), None)
+
     def _map(self, x: jnp.ndarray, caps: tuple, active: jnp.ndarray | None = None,
              previous: MappedTable | None = None):
         cell_f, cell_c, width_f, width_c, band_cap, fict_cap, fict_row, fict_rows, width_near = caps
@@ -365,8 +395,18 @@ class BorderMapping:
             self.origin, self.box, strict=True)]
         sites = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
         d_site = np.sqrt(np.sum(np.maximum(np.maximum(self.lo - sites, sites - self.hi), 0.0) ** 2, axis=1))
-        n_band = max(int(np.sum((np.arange(len(phys)) >= self.n_fine) & (out < self.band_coarse) & act)),
-                     int(np.sum((d_site > 0) & (d_site < self.band_coarse))))
+        coarse = (np.arange(len(phys)) >= self.n_fine) & act
+        dim = x.shape[1]
+        near, per_stray = np.zeros(int(coarse.sum()), bool), 0
+        if self.cover_strays:  # the band also holds the coarse particles around fine ones out of the box
+            reach = self.radius_fine + 0.5 * EDGE * lc  # (`_near_strays`), with room for STRAY_ROOM more strays
+            stray = np.argsort(-np.where(fine & act & (out > 0.5 * self.l_fine), out, -np.inf))[:STRAYS]
+            stray = stray[out[stray] > 0.5 * self.l_fine]
+            if len(stray):
+                near = (np.sqrt(((phys[coarse][:, None] - phys[stray][None]) ** 2).sum(-1)) < reach).any(axis=1)
+            per_stray = int(np.ceil(math.pi ** (dim / 2) / math.gamma(dim / 2 + 1) * (reach / lc) ** dim))
+        n_band = max(int(np.sum((out[coarse] < self.band_coarse) | near)),
+                     int(np.sum((d_site > 0) & (d_site < self.band_coarse)))) + STRAY_ROOM * per_stray
         band = max(8, int(np.ceil(n_band * mult)) + extra)
         fict = 4 * band
         runs = len(self.grid_fine.shifts)  # cells or strips a row reads
@@ -389,12 +429,12 @@ class BorderMapping:
         # rows at least as wide as a full lattice of their resolution needs (what a single-resolution table gets
         # from its first, full lattice): an empty fine box or a dry border at the start would otherwise size them
         # too small, and the first flow across would overflow and re-allocate (a recompile of the whole step)
-        dim = x.shape[1]
         dens_f = max(dens_f, lattice_constants(self.radius_fine / self.l_fine, 1.0, dim).count)
         dens_c = max(dens_c, lattice_constants(self.radius_coarse / lc, 1.0, dim).count)
         width_f, width_c = int(dens_f * mult) + extra, int(dens_c * mult) + extra
-        # a fine row has fictitious neighbours on the coarse side only: half of a full row across a straight border
-        fict_row = max(fict_row, int(np.ceil(0.5 * dens_f)))
+        # a fine row has fictitious neighbours on the coarse side only: half of a full row across a straight border,
+        # three quarters (the fine-lattice nodes that are no coarse site) for a stray deep in the coarse side
+        fict_row = max(fict_row, int(np.ceil((0.75 if self.cover_strays else 0.5) * dens_f)))
         near_w = 0 if probe.near is None else min(max(width_f, width_c),
                                                   int(np.asarray(probe.near < m).sum(axis=1).max() * mult) + extra)
         caps = (cell_f, cell_c, width_f, width_c, band, fict, max(1, int(fict_row * mult) + extra),

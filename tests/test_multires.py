@@ -1,5 +1,6 @@
 """Multiresolution border mapping (issue 5): border PND, triangulation, asymmetric PPE, GMRES, config errors."""
 
+import dataclasses
 import importlib.util
 from pathlib import Path
 
@@ -73,6 +74,30 @@ def test_border_pnd_on_a_perturbed_lattice_is_within_3_percent_and_no_worse_than
     interior_err = np.max(np.abs(n[inner & ~near] - 1.0))
     assert border_err < 0.03
     assert border_err <= 1.1 * interior_err
+
+
+def test_with_cover_strays_a_lone_fine_particle_deep_in_the_coarse_side_gets_fictitious_neighbours_and_a_full_pnd():
+    # a fine particle 10 fine spacings out of the box, at the centre of a coarse cell (a fine-lattice node), far
+    # beyond the band's coarse particles (5.1 fine spacings here): without fictitious particles around it its row
+    # lists four coarse particles only, n ~ 0.3 n0, and it is free surface inside the water
+    pos, nf, plain = _block(length=0.6)
+    mapping = dataclasses.replace(plain, cover_strays=True)
+    lone = int(np.argmin(np.sum((pos[:nf] - [0.155, 0.155]) ** 2, axis=1)))
+    corner = pos[nf:][np.argmin(np.sum((pos[nf:] - [0.30, 0.16]) ** 2, axis=1))]
+    pos = pos.copy()
+    pos[lone] = corner + L0  # the centre of the coarse cell
+    table = mapping.allocate(jnp.asarray(pos))
+    assert not bool(table.did_buffer_overflow)
+    n = _pnd(pos, mapping, table)
+    assert abs(n[lone] - 1.0) < 0.03, n[lone]
+    idx = np.asarray(table.idx[lone])
+    assert np.sum(idx >= len(pos)) - np.sum(idx == np.asarray(table.idx).max()) >= 8  # its fictitious neighbours
+    # the coarse rows are untouched: they never list fictitious particles, and the lone particle is no representative
+    coarse = np.arange(len(pos)) >= nf
+    inner, _ = _regions(pos, nf, length=0.6)
+    assert np.max(np.abs(n[inner & coarse & (pos[:, 0] > 0.26)] - 1.0)) < 1e-9
+    # `multires.cover_strays: false` (the default): fictitious particles within the band only
+    assert _pnd(pos, plain, plain.allocate(jnp.asarray(pos)))[lone] < 0.5
 
 
 def test_fictitious_particles_fill_the_fine_lattice_nodes_across_the_border_once_under_jit_and_eagerly():
