@@ -163,6 +163,12 @@ class BorderMapping:
                    cover_strays=cover_strays)
 
     @property
+    def stray_reach(self) -> float:
+        """How far the band reaches around a fine particle out of the box (`cover_strays`): its table radius plus
+        half the longest triangle edge, so every edge midpoint within its radius has both ends in the band."""
+        return self.radius_fine + 0.5 * EDGE * 2 * self.l_fine
+
+    @property
     def level(self) -> np.ndarray:
         return np.where(np.arange(self.n_particles) < self.n_fine, FINE, COARSE).astype(np.int8)
 
@@ -319,7 +325,7 @@ class BorderMapping:
         far = fine & (dist > 0.5 * lf)
         key, who = jax.lax.top_k(jnp.where(far, dist, -jnp.inf), min(STRAYS, n))
         count = jnp.sum(key > 0)
-        reach2 = (self.radius_fine + 0.5 * EDGE * 2 * lf) ** 2
+        reach2 = self.stray_reach**2
 
         def near(_):
             def one(k, hit):
@@ -398,13 +404,11 @@ class BorderMapping:
         coarse = (np.arange(len(phys)) >= self.n_fine) & act
         dim = x.shape[1]
         near, per_stray = np.zeros(int(coarse.sum()), bool), 0
-        if self.cover_strays:  # the band also holds the coarse particles around fine ones out of the box
-            reach = self.radius_fine + 0.5 * EDGE * lc  # (`_near_strays`), with room for STRAY_ROOM more strays
-            stray = np.argsort(-np.where(fine & act & (out > 0.5 * self.l_fine), out, -np.inf))[:STRAYS]
-            stray = stray[out[stray] > 0.5 * self.l_fine]
-            if len(stray):
-                near = (np.sqrt(((phys[coarse][:, None] - phys[stray][None]) ** 2).sum(-1)) < reach).any(axis=1)
-            per_stray = int(np.ceil(math.pi ** (dim / 2) / math.gamma(dim / 2 + 1) * (reach / lc) ** dim))
+        if self.cover_strays:  # the band also holds the coarse particles around fine ones out of the box, with
+            # room for STRAY_ROOM more strays, each reaching a ball of coarse sites
+            near = np.asarray(jax.jit(self._near_strays)(jnp.asarray(phys), jnp.asarray(out),
+                                                         jnp.asarray(fine & act)))[coarse]
+            per_stray = int(np.ceil(math.pi ** (dim / 2) / math.gamma(dim / 2 + 1) * (self.stray_reach / lc) ** dim))
         n_band = max(int(np.sum((out[coarse] < self.band_coarse) | near)),
                      int(np.sum((d_site > 0) & (d_site < self.band_coarse)))) + STRAY_ROOM * per_stray
         band = max(8, int(np.ceil(n_band * mult)) + extra)
