@@ -10,8 +10,7 @@ particles changed resolution, and the submerged fluid particle with the lowest n
 wall and 10 % of H under the surface level), with its PND split into real fine, real coarse and fictitious
 neighbours, whether it is a simplified (block representative) particle, and its pressure; and the particle with the
 largest PND jump still being blended in (`pnd_offset`), how far out of the fine box and with how many fictitious
-neighbours. Writes
-DIR/multires_events.json with --out.
+neighbours. A step whose map overflowed is re-run with a re-allocated one. Writes DIR/multires_events.json with --out.
 """
 
 from __future__ import annotations
@@ -63,10 +62,18 @@ def main(argv: list[str] | None = None) -> dict:
     def weights(position, table):
         return model.search.pairs(position, table).weight(rows.re_pnd)
 
-    events, last = [], None
+    events, last, reallocations = [], None, 0
     for _ in range(int(round(cfg.time.end / cfg.time.dt))):
-        old = nbrs
-        state, nbrs, d = step(state, nbrs, params)
+        extra = 0
+        while True:  # an overflowed map is re-allocated and the step re-run, as `mpsjax run` does per chunk
+            old = nbrs
+            new_state, new_nbrs, d = step(state, nbrs, params)
+            if not bool(d.overflow):
+                break
+            reallocations += 1
+            extra += max(4, nbrs.idx.shape[1] // 4)
+            nbrs = allocate_neighbors(model, state, extra, previous=nbrs)
+        state, nbrs = new_state, new_nbrs
         probe = float(d.probes[0]) / scale
         jumped = last is not None and abs(probe - last) > args.jump
         last = probe
@@ -108,7 +115,8 @@ def main(argv: list[str] | None = None) -> dict:
               f"blended PND jump {lg['offset']:+.3f} n0 ({lg['resolution']}, {lg['out_of_box_fine_spacings']:.1f} fine "
               f"spacings out of the box, {lg['fictitious_neighbours']} fictitious neighbours, n/n0 {lg['pnd']:.3f}, "
               f"P {lg['pressure']:.0f} Pa)", flush=True)
-    result = {"config": args.config, "set": args.set, "end": args.end, "jump": args.jump, "events": events}
+    result = {"config": args.config, "set": args.set, "end": args.end, "jump": args.jump,
+              "reallocations": reallocations, "events": events}
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "multires_events.json").write_text(json.dumps(result, indent=2))
