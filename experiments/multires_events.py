@@ -99,13 +99,14 @@ def main(argv: list[str] | None = None) -> dict:
         off = np.where(live, np.abs(np.asarray(nbrs.pnd_offset)), 0.0) / n0
         k = int(np.argmax(off))
         row_k = np.asarray(nbrs.idx)[k]
-        out = np.sqrt(np.sum(np.maximum(np.maximum(model.search.lo - x[k], x[k] - model.search.hi), 0.0) ** 2))
+        out = float(multires._box_distances(jnp.asarray(x[k:k + 1]), jnp.asarray(model.search.lo),
+                                            jnp.asarray(model.search.hi))[0][0])
         ev["largest_offset"] = {"particle": k, "x": float(x[k, 0]), "y": float(x[k, 1]),
                                 "resolution": "fine" if k < nf else "coarse",
                                 "offset": float(np.asarray(nbrs.pnd_offset)[k] / n0), "pnd": float(nd[k]),
                                 "pressure": float(p[k]), "out_of_box_fine_spacings": float(out / cfg.particle_spacing),
-                                "fictitious_neighbours": int(np.sum((row_k >= n)
-                                                                    & (row_k < n + nbrs.parents.shape[0])))}
+                                "fictitious_neighbours": int(np.sum(multires.slot_kinds(
+                                    row_k, nf, n, nbrs.parents.shape[0])["fictitious"]))}
         events.append(ev)
         lo, lg = ev["lowest"], ev["largest_offset"]
         print(f"t {ev['time']:.4f} s: probe {probe:.3f} rho g H, map {'rebuilt' if ev['map_rebuilt'] else 'kept'}, "

@@ -24,6 +24,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from mpsjax import multires
 from mpsjax.config import load_config
 from mpsjax.simulate import SimulationError, run
 
@@ -68,7 +69,7 @@ def main(argv: list[str] | None = None) -> dict:
             if cfg.multires.enabled:  # fine particles out of the fine box (waiting to merge, or alone)
                 x, lf = g["position"][:], cfg.particle_spacing
                 box = np.asarray(cfg.multires.fine_region, float)
-                out = np.sqrt(np.sum(np.maximum(np.maximum(box[:2] - x, x - box[2:]), 0.0) ** 2, axis=1)) / lf
+                out = np.asarray(multires._box_distances(x, box[:2], box[2:])[0]) / lf
                 fine_out = fluid & (spacing < 1.5 * lf) & (out > 0) & (x[:, 1] < cfg.tank.height)  # not parked
                 strays["fine_out"].append(int(fine_out.sum()))
                 strays["fine_out_beyond_6"].append(int(np.sum(fine_out & (out > 6))))

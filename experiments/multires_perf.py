@@ -8,7 +8,10 @@ models carry 2 % spare slots (`multires.spare`), since nothing crosses the borde
 DIR/multires_perf.json and DIR/multires_perf.png.
 
     python experiments/multires_perf.py --out DIR [--l0 0.0333333] [--sizes 0.1,0.0666667] [--steps 20]
-        [--setups all_fine,fine_25pct] [--set KEY=VALUE ...]
+        [--setups all_fine,fine_25pct] [--rounds 4] [--set KEY=VALUE ...]
+
+With --rounds R the Fig. 8a setups are all compiled first and then timed in turn, steps/R steps each per round,
+so that the ratio of two setups is measured over the same minutes of the machine (`speedup_75pct_coarse_by_round`).
 """
 
 from __future__ import annotations
@@ -56,27 +59,65 @@ def _snap(l0: float) -> float:
     return LENGTH / (2 * k)
 
 
-def time_steps(cfg, steps: int) -> dict:
-    """Mean seconds per step over `steps` steps after one warm-up (compile) step (and the median, the fastest and
-    every step's time: the work of a step is deterministic, so their spread is the machine's noise)."""
+def prepare(cfg):
+    """A setup ready to time: built, its table or map allocated, its step compiled by one warm-up step. Returns
+    (advance, info): advance(k) runs k more steps from where the last call stopped and returns their seconds and
+    PPE iterations; info holds the sizes, the warm-up seconds and a callable that says whether the table overflowed."""
     model, state, params = build_model(cfg)
     t0 = time.perf_counter()
     nbrs = allocate_neighbors(model, state)
     step = jax.jit(make_step(model))
-    state, nbrs, d = step(state, nbrs, params)
+    state, nbrs, _ = step(state, nbrs, params)
     jax.block_until_ready(state.position)
-    warm = time.perf_counter() - t0
-    times, its = [], []
-    for _ in range(steps):
-        t = time.perf_counter()
-        state, nbrs, d = step(state, nbrs, params)
-        jax.block_until_ready(state.position)
-        times.append(time.perf_counter() - t)
-        its.append(int(d.ppe_iterations))
-    return {"n_particles": model.n_particles, "n_fluid": model.n_fluid, "step_s": float(np.mean(times)),
+    carry = {"state": state, "nbrs": nbrs}
+
+    def advance(k: int) -> tuple[list[float], list[int]]:
+        times, its = [], []
+        for _ in range(k):
+            t = time.perf_counter()
+            carry["state"], carry["nbrs"], d = step(carry["state"], carry["nbrs"], params)
+            jax.block_until_ready(carry["state"].position)
+            times.append(time.perf_counter() - t)
+            its.append(int(d.ppe_iterations))
+        return times, its
+
+    info = {"n_particles": model.n_particles, "n_fluid": model.n_fluid, "warmup_s": time.perf_counter() - t0,
+            "overflow": lambda: bool(carry["nbrs"].did_buffer_overflow)}
+    return advance, info
+
+
+def _summary(info: dict, times: list[float], its: list[int]) -> dict:
+    return {"n_particles": info["n_particles"], "n_fluid": info["n_fluid"], "step_s": float(np.mean(times)),
             "step_s_min": float(np.min(times)), "step_s_median": float(np.median(times)),
             "step_s_each": [float(t) for t in times], "ppe_iterations": float(np.mean(its)),
-            "overflow": bool(nbrs.did_buffer_overflow), "warmup_s": warm}
+            "overflow": info["overflow"](), "warmup_s": info["warmup_s"]}
+
+
+def time_steps(cfg, steps: int) -> dict:
+    """Mean seconds per step over `steps` steps after one warm-up (compile) step (and the median, the fastest and
+    every step's time: the work of a step is deterministic, so their spread is the machine's noise)."""
+    advance, info = prepare(cfg)
+    return _summary(info, *advance(steps))
+
+
+def time_interleaved(cfgs: dict, steps: int, rounds: int) -> tuple[dict, list[dict]]:
+    """`time_steps` for several setups at once, all compiled first, then steps / rounds steps of each in turn for
+    `rounds` rounds: the machine's slow minutes then fall on every setup alike. Also returns each round's mean
+    seconds per step by setup."""
+    if rounds < 1 or steps % rounds:
+        raise SystemExit(f"--rounds must be >= 1 and divide --steps ({steps}); got {rounds}")
+    ready = {name: prepare(cfg) for name, cfg in cfgs.items()}
+    pooled = {name: ([], []) for name in cfgs}
+    per_round = []
+    for _ in range(rounds):
+        this = {}
+        for name, (advance, _) in ready.items():
+            t, i = advance(steps // rounds)
+            pooled[name][0].extend(t)
+            pooled[name][1].extend(i)
+            this[name] = float(np.mean(t))
+        per_round.append(this)
+    return {name: _summary(ready[name][1], *pooled[name]) for name in cfgs}, per_round
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -88,6 +129,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--dt", type=float, default=1e-3)
     ap.add_argument("--setups", default="", help="comma-separated subset of the Fig. 8a setups (default all)")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="time the Fig. 8a setups in turn, steps/rounds steps each per round (all compiled first)")
     ap.add_argument("--replot", action="store_true", help="only redraw DIR/multires_perf.png from its JSON")
     ap.add_argument("--set", action="append", default=[], help="KEY=VALUE override applied to every setup")
     args = ap.parse_args(argv)
@@ -104,12 +147,22 @@ def main(argv: list[str] | None = None) -> dict:
     result = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
               "cpu_count": __import__("os").cpu_count(), "date": date.today().isoformat(),
               "backend": jax.default_backend(), "steps": args.steps, "dt": args.dt, "l0_fine": l0,
-              "overrides": args.set, "setups": {}}
-    for name, (spacing, frac) in setups.items():
-        r = time_steps(_config(spacing, frac, args.dt, args.set), args.steps)
-        result["setups"][name] = r
-        print(name, json.dumps(r), flush=True)
-        (args.out / "multires_perf.json").write_text(json.dumps(result, indent=2))  # kept if stopped early
+              "overrides": args.set, "rounds": args.rounds, "setups": {}}
+    if args.rounds == 1:
+        for name, (spacing, frac) in setups.items():
+            r = time_steps(_config(spacing, frac, args.dt, args.set), args.steps)
+            result["setups"][name] = r
+            print(name, json.dumps(r), flush=True)
+            (args.out / "multires_perf.json").write_text(json.dumps(result, indent=2))  # kept if stopped early
+    else:
+        result["setups"], rounds = time_interleaved(
+            {name: _config(spacing, frac, args.dt, args.set) for name, (spacing, frac) in setups.items()},
+            args.steps, args.rounds)
+        result["step_s_by_round"] = rounds
+        if "all_fine" in setups and "fine_25pct" in setups:
+            result["speedup_75pct_coarse_by_round"] = [r["all_fine"] / r["fine_25pct"] for r in rounds]
+        for name, r in result["setups"].items():
+            print(name, json.dumps(r), flush=True)
     sweep = []
     for s in [_snap(float(v)) for v in args.sizes.split(",") if v]:
         fine = time_steps(_config(s, None, args.dt, args.set), args.steps)

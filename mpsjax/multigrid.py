@@ -150,7 +150,7 @@ def placeholder(layout: MultigridLayout, n: int, dtype) -> Hierarchy:
 
 def refreshed(layout: MultigridLayout, hier: Hierarchy, step: jnp.ndarray, every: int, position: jnp.ndarray,
               idx: jnp.ndarray, offdiag: jnp.ndarray, diag: jnp.ndarray,
-              unknown: jnp.ndarray) -> tuple[Hierarchy, Coupling | None]:
+              unknown: jnp.ndarray, block: tuple | None = None) -> tuple[Hierarchy, Coupling | None]:
     """`hier` while it is younger than `every` steps, else a new one built from K at `step` (a real branch), and
     with `layout.coupled` this step's `Coupling` to it (else None).
 
@@ -160,7 +160,7 @@ def refreshed(layout: MultigridLayout, hier: Hierarchy, step: jnp.ndarray, every
     A coupled hierarchy is also rebuilt when a pair of K reaches past the stencil of the cells its particles
     had at the build; built at this step's positions, every pair of K fits (re_lap <= radius x cell)."""
     def rebuild(_):
-        return fresh(layout, position, idx, offdiag, diag, unknown, built=step)
+        return fresh(layout, position, idx, offdiag, diag, unknown, built=step, block=block)
 
     old = coupling(layout, hier, idx, offdiag, diag, unknown) if layout.coupled else None
     due = step - hier.built >= every
@@ -246,8 +246,13 @@ def apply_coupling(layout: MultigridLayout, cpl: Coupling, e: jnp.ndarray) -> jn
 
 
 def build(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offdiag: jnp.ndarray,
-          diag: jnp.ndarray, unknown: jnp.ndarray, built: jnp.ndarray | int = 0) -> Hierarchy:
-    """Aggregate the particle matrix K = diag - offdiag (over unknowns) into the grid hierarchy."""
+          diag: jnp.ndarray, unknown: jnp.ndarray, built: jnp.ndarray | int = 0,
+          block: tuple | None = None) -> Hierarchy:
+    """Aggregate the particle matrix K = diag - offdiag (over unknowns) into the grid hierarchy.
+
+    `block` = (rows (R,), cols (R, F), vals (R, F)): entries of K off the table (K_ij = -vals, rows or cols N where
+    unused), aggregated too: the second parents of a multiresolution K (`multires.BorderSystem`), without which
+    the coarse levels see the border rows short of half their fictitious coupling."""
     lv = layout.levels[0]
     shape = jnp.asarray(lv.shape)
     ci = jnp.clip(jnp.floor((position - jnp.asarray(layout.origin, position.dtype)) / layout.h).astype(jnp.int32),
@@ -270,6 +275,15 @@ def build(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offd
     per_particle = jax.ops.segment_sum((-offdiag).ravel(), seg, num_segments=n * n_slots).reshape(n, n_slots)
     per_particle = per_particle.at[:, centre].add(jnp.where(unknown, diag, 0.0))
     a1 = jax.ops.segment_sum(per_particle, cell, num_segments=lv.size + 1)
+    if block is not None:  # a few rows: added to their cells' stencils, not to the (N, S) rows
+        rows, cols, vals = block
+        pad = jnp.concatenate([ci, jnp.zeros((1, ci.shape[1]), ci.dtype)])
+        ri, cj = pad[jnp.minimum(rows, n)], pad[jnp.minimum(cols, n)]
+        slot_b = jnp.zeros(cols.shape, jnp.int32)
+        for k in range(ci.shape[1]):
+            slot_b = slot_b * width + jnp.clip(cj[..., k] - ri[:, None, k], -r, r) + r
+        cell_r = jnp.concatenate([cell, jnp.full(1, lv.size, cell.dtype)])[jnp.minimum(rows, n)]
+        a1 = a1.at[jnp.broadcast_to(cell_r[:, None], cols.shape), slot_b].add(jnp.where(cols < n, -vals, 0.0))
     a = a1[: lv.size].reshape(lv.shape + (n_slots,))
     stencils = [a]
     for fine, coarse in zip(layout.levels[:-1], layout.levels[1:], strict=True):
@@ -292,9 +306,11 @@ def build(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offd
 
 
 def fresh(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offdiag: jnp.ndarray, diag: jnp.ndarray,
-          unknown: jnp.ndarray, built: jnp.ndarray | int = 0) -> tuple[Hierarchy, Coupling | None]:
-    """A hierarchy built from K at `position` and, with `layout.coupled`, K's `Coupling` to it (else None)."""
-    hier = build(layout, position, idx, offdiag, diag, unknown, built=built)
+          unknown: jnp.ndarray, built: jnp.ndarray | int = 0,
+          block: tuple | None = None) -> tuple[Hierarchy, Coupling | None]:
+    """A hierarchy built from K at `position` (with the off-table `block`, as in `build`) and, with
+    `layout.coupled`, K's `Coupling` to it (else None; a coupled layout takes no block)."""
+    hier = build(layout, position, idx, offdiag, diag, unknown, built=built, block=block)
     return hier, (coupling(layout, hier, idx, offdiag, diag, unknown) if layout.coupled else None)
 
 

@@ -395,12 +395,13 @@ class BorderMapping:
         cell_c = int(np.ceil(self._densest(self.grid_coarse, xn[seen_by_coarse & act], xn[~fine & act],
                                            self.radius_coarse, 2 * self.l_fine) * mult)) + extra
         phys = np.asarray(position)
-        out = np.sqrt(np.sum(np.maximum(np.maximum(self.lo - phys, phys - self.hi), 0.0) ** 2, axis=1))
+        lo, hi = jnp.asarray(self.lo, position.dtype), jnp.asarray(self.hi, position.dtype)
+        out = np.asarray(_box_distances(jnp.asarray(phys), lo, hi)[0])
         lc = 2 * self.l_fine  # coarse lattice sites of the search region in the band: fluid may fill any of them
         axes = [np.arange(o + self.radius_coarse, o + b - self.radius_coarse, lc) for o, b in zip(
             self.origin, self.box, strict=True)]
         sites = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
-        d_site = np.sqrt(np.sum(np.maximum(np.maximum(self.lo - sites, sites - self.hi), 0.0) ** 2, axis=1))
+        d_site = np.asarray(_box_distances(jnp.asarray(sites, position.dtype), lo, hi)[0])
         coarse = (np.arange(len(phys)) >= self.n_fine) & act
         dim = x.shape[1]
         near, per_stray = np.zeros(int(coarse.sum()), bool), 0

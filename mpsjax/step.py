@@ -125,6 +125,11 @@ def assemble_pressure(model: Model, rows: RowConstants, pairs, nbrs, unknown: jn
     return system, carrier_j, w_l
 
 
+def _block(system: ppe.PoissonSystem) -> tuple | None:
+    """K's entries off the neighbour table, for the multigrid hierarchy: a multiresolution K's second parents."""
+    return (system.rows, system.cols, system.vals) if isinstance(system, multires.BorderSystem) else None
+
+
 def make_pressure_solve(model: Model) -> Callable:
     """(K, f, x0, positions[, hierarchy]) -> (P, SolveInfo): PCG (single resolution) or GMRES (multiresolution,
     asymmetric K), preconditioned by Jacobi or by the multigrid V-cycle: on the given hierarchy, else on one built
@@ -139,7 +144,7 @@ def make_pressure_solve(model: Model) -> Callable:
             k = jax.lax.stop_gradient(system)
             if hierarchy is None:
                 hier, coupling = multigrid.fresh(layout, jax.lax.stop_gradient(position), k.idx, k.offdiag, k.diag,
-                                                 k.unknown)
+                                                 k.unknown, block=_block(k))
             else:
                 hier = jax.lax.stop_gradient(hierarchy)
             coupling = None if coupling is None else jax.lax.stop_gradient(coupling)
@@ -238,7 +243,7 @@ def make_substages(model: Model) -> Stages:
             k = jax.lax.stop_gradient(system)
             hier, cpl = multigrid.refreshed(model.multigrid, hier, state.step, refresh,
                                             jax.lax.stop_gradient(pred.r_star), k.idx, k.offdiag, k.diag,
-                                            k.unknown)
+                                            k.unknown, block=_block(k))
         carrier_near = None if pn is ps else pn.neighbour_values(carrier, fill=False)
         return PressureProblem(system=system, rhs=f, pairs=ps, u_star=u_star, r_star=pred.r_star,
                                surface=surface, unknown=unknown, carrier_j=carrier_j, preconditioner=hier, coupling=cpl,

@@ -300,6 +300,45 @@ def test_border_matrix_splits_fictitious_entries_between_parents_and_gmres_solve
     assert bool(info.converged) and int(info.iterations) > 0
     np.testing.assert_allclose(np.asarray(p), np.linalg.solve(dense, np.asarray(f)), rtol=1e-7, atol=1e-9)
 
+def test_multigrid_hierarchy_of_the_border_system_is_the_galerkin_product_of_the_whole_k_second_parents_too():
+    from mpsjax import multigrid
+    from mpsjax.simulate import allocate_neighbors
+    from mpsjax.step import _block, assemble_pressure, row_constants
+
+    model, state, _ = _load("multires_bvp").case(0.1, True)
+    lay = model.multigrid
+    x = state.position
+    table = allocate_neighbors(model, state)
+    n = len(model.kind)
+    unknown = jnp.asarray(model.kind != 2) & (x[:, 1] < 1.9) & state.active
+    system = jax.jit(lambda t, u: assemble_pressure(model, row_constants(model), model.search.pairs(x, t), t, u,
+                                                    jnp.asarray(1.0))[0])(table, unknown)
+    kd = np.asarray(jax.vmap(system.matvec)(jnp.eye(n))).T
+    build = jax.jit(lambda k, b: multigrid.build(lay, x, k.idx, k.offdiag, k.diag, k.unknown, block=b))
+    hier = build(system, _block(system))
+    unk, cell = np.asarray(unknown), np.asarray(hier.cell)
+    lv = lay.levels[0]
+    agg = np.zeros((n, lv.size))
+    agg[np.arange(n)[unk], cell[unk]] = 1.0
+    galerkin = agg.T @ kd @ agg
+
+    def first_level(h):
+        a = np.moveaxis(np.asarray(h.stencils[0]), 0, -1).reshape(lv.size, -1)
+        dense = np.zeros((lv.size, lv.size))
+        for c in range(lv.size):
+            ci = np.array(np.unravel_index(c, lv.shape))
+            for s, o in enumerate(lv.offsets):
+                j = ci + o
+                if np.all(j >= 0) and np.all(j < lv.shape):
+                    dense[c, np.ravel_multi_index(tuple(j), lv.shape)] += a[c, s]
+        return dense
+
+    scale = np.abs(galerkin).max()
+    assert np.allclose(first_level(hier), galerkin, atol=1e-9 * scale)
+    # without the second parents' block the coarse operator misses half of every fictitious coupling
+    assert np.abs(first_level(build(system, None)) - galerkin).max() > 1e-3 * scale
+
+
 def test_multires_pressure_of_the_fine_half_matches_the_single_resolution_bvp():
     bvp = _load("multires_bvp")
     l0 = 0.05
