@@ -32,7 +32,16 @@ import yaml
 from mpsjax.config import PARAM_KEYS, Config, ConfigError, load_config, to_yaml
 from mpsjax.metrics import score_pressure
 from mpsjax.model import Model, Params, build_model, make_params
-from mpsjax.simulate import SimulationError, _append, _first_failure, _plan, _snapshot, open_writer, run
+from mpsjax.simulate import (
+    SimulationError,
+    _append,
+    _first_failure,
+    _plan,
+    _snapshot,
+    allocate_neighbors,
+    open_writer,
+    run,
+)
 from mpsjax.step import make_batched_chunk, make_mapped_chunk
 
 BATCHED_KEYS = PARAM_KEYS  # config keys that only change Params: one batched computation
@@ -195,6 +204,11 @@ def _take(tree, rows: Sequence[int]):
     return jax.tree.map(lambda x: x[idx], tree)
 
 
+def _row(tree, r: int):
+    """Member `r` of a stacked pytree."""
+    return jax.tree.map(lambda x: x[r], tree)
+
+
 def _member_numpy(diags: dict[str, np.ndarray], b: int, n: int, step0: int) -> dict[str, np.ndarray]:
     out = {k: v[:n, b] for k, v in diags.items()}
     out["step"] = step0 + 1 + np.arange(n)
@@ -217,7 +231,7 @@ class _Batch:
         self._init = (state, nbrs)
         self.extra = 0
         self.reallocations = 0
-        self._rebuild = jax.jit(jax.vmap(model.search.rebuild))
+        self._rebuild = jax.jit(jax.vmap(model.search.rebuild))  # multiresolution: (x, map, active)
 
     def width(self, n_live: int) -> int:
         k = len(self.devices)
@@ -252,9 +266,12 @@ class _Batch:
             self.reallocations += 1
             if self.extra > 50 * width:
                 raise SimulationError("neighbour list keeps overflowing in the batched sweep")
-            template = self.model.search.allocate(self.states.position[int(np.argmax(overflow))],
-                                                  extra_capacity=self.extra)
-            self.nbrs = self._rebuild(self.states.position, self.place(_stack([template] * len(self.slots))))
+            row = int(np.argmax(overflow))
+            template = allocate_neighbors(self.model, _row(self.states, row), self.extra,
+                                          previous=_row(self.nbrs, row) if self.model.multires else None)
+            tables = self.place(_stack([template] * len(self.slots)))
+            extra = (self.states.active,) if self.model.multires else ()
+            self.nbrs = self._rebuild(self.states.position, tables, *extra)
 
     def shrink(self, live: list[int]) -> None:
         """Drop finished members once at most half the slots are live (each new width is one compile);
@@ -294,7 +311,7 @@ def _run_batched(members: list[SweepMember], key: str, dirs: list, progress: Cal
     plans = [_plan(m.cfg) for m in members]
     n_total = [p[0] for p in plans]
     per = [p[1] for p in plans]
-    nbrs = model.search.allocate(state.position, extra_capacity=extra_capacity)
+    nbrs = allocate_neighbors(model, state, extra_capacity)  # a multiresolution model's spare slots left out
     batch = _Batch(model, state, nbrs, params, devices)
     n_members = len(members)
     writers = [None] * n_members

@@ -180,3 +180,38 @@ def test_sharded_batch_on_two_cpu_devices_equals_unsharded():
     assert min(out["peak"]) > 1000.0
     for diff, peak in zip(out["diff"], out["peak"], strict=True):
         assert diff <= 1e-6 * peak
+
+
+def test_a_multires_sweep_sizes_its_border_map_without_the_spare_slots_and_matches_single_runs(tmp_path, monkeypatch):
+    # before 2026-12-20 the batched sweep sized the border map with the parked spare slots counted as particles
+    # (a 5 mm multiresolution dam-break sweep ran 8x slower than now); every member must equal its own run
+    from pathlib import Path
+
+    import mpsjax.sweep as sweep_module
+    from mpsjax.model import build_model
+    from mpsjax.simulate import allocate_neighbors
+
+    path = str(Path(__file__).resolve().parents[1] / "configs" / "hydrostatic_multires.yaml")
+    over = ["particle_spacing=0.02", "tank.length=0.64", "fluid.blocks=[[0, 0, 0.64, 0.48]]",
+            "multires.fine_region=[-.inf, -.inf, 0.32, .inf]", "time.dt=1e-3", "reference_height=0.48",
+            "time.end=0.02", "time.output_every=0.01"]
+    base = load_config(path, over)
+    seen = []
+    init = sweep_module._Batch.__init__
+
+    def spy(self, model, state, nbrs, *rest):
+        seen.append(nbrs)
+        init(self, model, state, nbrs, *rest)
+
+    monkeypatch.setattr(sweep_module._Batch, "__init__", spy)
+    densities = [1000.0, 1000.0 * (1 + 1e-10)]
+    res = sweep(base, "fluid.density", densities, out_dir=tmp_path / "sweep")
+    assert res.mode == "batched" and [m.status for m in res.members] == ["completed"] * 2
+    model, state, _ = build_model(base)
+    assert not bool(np.all(np.asarray(state.active)))  # the model has parked spare slots
+    assert seen[0].caps == allocate_neighbors(model, state).caps
+    assert seen[0].caps != model.search.allocate(state.position).caps  # what counting the spare slots gives
+    for m, rho in zip(res.members, densities, strict=True):
+        single = run(load_config(path, over + [f"fluid.density={rho}"]), tmp_path / f"one_{rho}")
+        np.testing.assert_allclose(m.diagnostics["max_speed"], single.diagnostics["max_speed"], rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(m.diagnostics["n_surface"], single.diagnostics["n_surface"])
