@@ -376,7 +376,9 @@ def _run_batched(members: list[SweepMember], key: str, dirs: list, progress: Cal
             batch.states, batch.nbrs = new_states, new_nbrs
             live = [m for m in live if m not in finished]
             if progress is not None:
-                times = [done[m] * members[m].cfg.time.dt for m in live] or [0.0]
+                # the slowest live member's time; once all are done, the latest end (not 0)
+                times = ([done[m] * members[m].cfg.time.dt for m in live]
+                         or [max(done[m] * members[m].cfg.time.dt for m in range(n_members))])
                 its = float(np.mean(host["ppe_iterations"]))
                 progress(sum(done), total_steps, min(times), its,
                          model.n_particles * sum(done) / max(elapsed, 1e-9))

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from poisson_case import poisson_system
+from poisson_case import poisson_system, stencil_matrix
 
 import mpsjax  # noqa: F401
 from mpsjax import multigrid, ppe
@@ -29,22 +29,6 @@ def _system(cfg_dict, perturb=0.0):
 
 def _dense(fn, n):
     return np.stack([np.asarray(fn(jnp.eye(n)[i])) for i in range(n)], axis=1)
-
-
-def _stencil_matrix(a, level):
-    """Dense matrix of a grid stencil (level.shape + (S,)); also returns the coefficients pointing off the grid."""
-    a = np.asarray(a).reshape(level.size, -1)
-    dense = np.zeros((level.size, level.size))
-    outside = []
-    for c in range(level.size):
-        ci = np.array(np.unravel_index(c, level.shape))
-        for s, o in enumerate(level.offsets):
-            j = ci + o
-            if np.all(j >= 0) and np.all(j < level.shape):
-                dense[c, np.ravel_multi_index(tuple(j), level.shape)] += a[c, s]
-            else:
-                outside.append((c, s))
-    return dense, outside
 
 
 @pytest.mark.parametrize(("cell", "over"), [(2.0, 1.5), (4.0, 1.0), (4.0, 1.5), (4.0, 1.9)])
@@ -73,7 +57,7 @@ def test_first_level_is_the_galerkin_product():
     p = np.zeros((n, lv.size))
     p[np.arange(n)[unk], cell[unk]] = 1.0
     galerkin = p.T @ kd @ p
-    rebuilt, _ = _stencil_matrix(jnp.moveaxis(hier.stencils[0], 0, -1), lv)
+    rebuilt, _ = stencil_matrix(jnp.moveaxis(hier.stencils[0], 0, -1), lv)
     assert np.allclose(rebuilt, galerkin, atol=1e-9 * np.abs(galerkin).max())
 
 
@@ -82,7 +66,7 @@ def test_coarsening_is_the_galerkin_product_of_aggregation():
     coarse = multigrid.GridLevel((3, 2), 1)
     rng = np.random.default_rng(1)
     a = rng.normal(size=(fine.size, len(fine.offsets)))
-    dense, outside = _stencil_matrix(a, fine)
+    dense, outside = stencil_matrix(a, fine)
     for c, s in outside:
         a[c, s] = 0.0  # coefficients pointing outside the grid do not exist
     a = a.reshape(fine.shape + (len(fine.offsets),))
@@ -92,7 +76,7 @@ def test_coarsening_is_the_galerkin_product_of_aggregation():
         p[c, np.ravel_multi_index(tuple(ci // 2), coarse.shape)] = 1.0
     want = p.T @ dense @ p
     got_st = np.asarray(multigrid._coarsen(jnp.asarray(a), fine, coarse)).reshape(coarse.size, -1)
-    got, outside = _stencil_matrix(got_st, coarse)
+    got, outside = stencil_matrix(got_st, coarse)
     assert all(abs(got_st[c, s]) < 1e-12 for c, s in outside)
     assert np.allclose(got, want)
 

@@ -301,6 +301,8 @@ def test_border_matrix_splits_fictitious_entries_between_parents_and_gmres_solve
     np.testing.assert_allclose(np.asarray(p), np.linalg.solve(dense, np.asarray(f)), rtol=1e-7, atol=1e-9)
 
 def test_multigrid_hierarchy_of_the_border_system_is_the_galerkin_product_of_the_whole_k_second_parents_too():
+    from poisson_case import stencil_matrix
+
     from mpsjax import multigrid
     from mpsjax.simulate import allocate_neighbors
     from mpsjax.step import _block, assemble_pressure, row_constants
@@ -323,15 +325,7 @@ def test_multigrid_hierarchy_of_the_border_system_is_the_galerkin_product_of_the
     galerkin = agg.T @ kd @ agg
 
     def first_level(h):
-        a = np.moveaxis(np.asarray(h.stencils[0]), 0, -1).reshape(lv.size, -1)
-        dense = np.zeros((lv.size, lv.size))
-        for c in range(lv.size):
-            ci = np.array(np.unravel_index(c, lv.shape))
-            for s, o in enumerate(lv.offsets):
-                j = ci + o
-                if np.all(j >= 0) and np.all(j < lv.shape):
-                    dense[c, np.ravel_multi_index(tuple(j), lv.shape)] += a[c, s]
-        return dense
+        return stencil_matrix(jnp.moveaxis(h.stencils[0], 0, -1), lv)[0]
 
     scale = np.abs(galerkin).max()
     assert np.allclose(first_level(hier), galerkin, atol=1e-9 * scale)
