@@ -245,6 +245,16 @@ def apply_coupling(layout: MultigridLayout, cpl: Coupling, e: jnp.ndarray) -> jn
     return y
 
 
+def _pair_slots(ci: jnp.ndarray, rows: jnp.ndarray, cols: jnp.ndarray, r: int) -> jnp.ndarray:
+    """Stencil slot (radius r) of the cell of particle cols[i, k] seen from that of particle rows[i] (index N: a
+    zero cell); one scalar gather per axis (an (N, K, d) gather is slow on the CPU)."""
+    slot = jnp.zeros(cols.shape, jnp.int32)
+    for k in range(ci.shape[1]):
+        c = jnp.concatenate([ci[:, k], jnp.zeros(1, ci.dtype)])
+        slot = slot * (2 * r + 1) + jnp.clip(c[cols] - c[rows][:, None], -r, r) + r
+    return slot
+
+
 def build(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offdiag: jnp.ndarray,
           diag: jnp.ndarray, unknown: jnp.ndarray, built: jnp.ndarray | int = 0,
           block: tuple | None = None) -> Hierarchy:
@@ -262,26 +272,19 @@ def build(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offd
     # stencil slot of every pair: offset of j's cell from i's cell
     r = lv.radius
     width = 2 * r + 1
-    slot = jnp.zeros(idx.shape, jnp.int32)
-    for k in range(ci.shape[1]):  # one scalar gather per axis (an (N, K, d) gather is slow on the CPU)
-        cj = jnp.concatenate([ci[:, k], jnp.zeros(1, ci.dtype)])[idx]
-        slot = slot * width + jnp.clip(cj - ci[:, k, None], -r, r) + r
+    n = idx.shape[0]
+    slot = _pair_slots(ci, jnp.arange(n), idx, r)
     n_slots = width ** ci.shape[1]
     centre = n_slots // 2
     # per-particle row sums by stencil slot (a segment sum into N x S bins, nearly sorted), then one segment sum
     # of the (N, S) rows into cells; masked dense sums per slot or one scatter into cell bins cost 3-5x more here
-    n = idx.shape[0]
     seg = (jnp.arange(n, dtype=jnp.int32)[:, None] * n_slots + slot).ravel()
     per_particle = jax.ops.segment_sum((-offdiag).ravel(), seg, num_segments=n * n_slots).reshape(n, n_slots)
     per_particle = per_particle.at[:, centre].add(jnp.where(unknown, diag, 0.0))
     a1 = jax.ops.segment_sum(per_particle, cell, num_segments=lv.size + 1)
     if block is not None:  # a few rows: added to their cells' stencils, not to the (N, S) rows
         rows, cols, vals = block
-        pad = jnp.concatenate([ci, jnp.zeros((1, ci.shape[1]), ci.dtype)])
-        ri, cj = pad[jnp.minimum(rows, n)], pad[jnp.minimum(cols, n)]
-        slot_b = jnp.zeros(cols.shape, jnp.int32)
-        for k in range(ci.shape[1]):
-            slot_b = slot_b * width + jnp.clip(cj[..., k] - ri[:, None, k], -r, r) + r
+        slot_b = _pair_slots(ci, jnp.minimum(rows, n), jnp.minimum(cols, n), r)
         cell_r = jnp.concatenate([cell, jnp.full(1, lv.size, cell.dtype)])[jnp.minimum(rows, n)]
         a1 = a1.at[jnp.broadcast_to(cell_r[:, None], cols.shape), slot_b].add(jnp.where(cols < n, -vals, 0.0))
     a = a1[: lv.size].reshape(lv.shape + (n_slots,))
