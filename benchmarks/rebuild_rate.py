@@ -26,7 +26,7 @@ def main() -> None:
 
     from mpsjax.config import load_config
     from mpsjax.model import build_model
-    from mpsjax.simulate import allocate_neighbors
+    from mpsjax.simulate import allocate_neighbors, grown_capacity
     from mpsjax.step import make_step
 
     spacing = [] if args.l0 is None else [f"particle_spacing={args.l0}"]
@@ -47,7 +47,7 @@ def main() -> None:
         (new_state, new_nbrs), (rebuilt, overflow, converted) = block(state, nbrs)
         extra = 0
         while bool(overflow.any()):  # re-run the block with a larger table, as `simulate.run` does
-            extra += max(4, nbrs.idx.shape[1] // 4)
+            extra = grown_capacity(extra, nbrs.idx.shape[1])
             nbrs = allocate_neighbors(model, state, extra, previous=nbrs)
             (new_state, new_nbrs), (rebuilt, overflow, converted) = block(state, nbrs)
         state, nbrs = new_state, new_nbrs

@@ -30,7 +30,7 @@ from mpsjax import multires  # noqa: E402
 from mpsjax.config import load_config  # noqa: E402
 from mpsjax.geometry import FLUID  # noqa: E402
 from mpsjax.model import build_model  # noqa: E402
-from mpsjax.simulate import allocate_neighbors  # noqa: E402
+from mpsjax.simulate import allocate_neighbors, grown_capacity  # noqa: E402
 from mpsjax.step import make_step, row_constants  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> dict:
             if not bool(d.overflow):
                 break
             reallocations += 1
-            extra += max(4, nbrs.idx.shape[1] // 4)
+            extra = grown_capacity(extra, nbrs.idx.shape[1])
             nbrs = allocate_neighbors(model, state, extra, previous=nbrs)
         state, nbrs = new_state, new_nbrs
         probe = float(d.probes[0]) / scale

@@ -40,6 +40,7 @@ import numpy as np
 from mpsjax.config import CALIBRATABLE_KEYS, CALIBRATION_HORIZON, CALIBRATION_MODES, PARAM_KEYS, Config, ConfigError
 from mpsjax.metrics import load_reference
 from mpsjax.model import Model, Params, ParticleState, build_model
+from mpsjax.simulate import allocate_neighbors, grown_capacity
 from mpsjax.step import make_chunk
 
 CALIBRATABLE = {k: PARAM_KEYS[k] for k in CALIBRATABLE_KEYS}  # config key -> Params field (all positive)
@@ -181,7 +182,8 @@ class Objective:
             health = (out if kind == "value" else out[0])[1][0]
             if not bool(health["overflow"]):
                 break
-            self._extra += max(4, self.nbrs0.idx.shape[1] // 4)  # grow the table and redo the evaluation
+            # grow the table and redo the evaluation
+            self._extra = grown_capacity(self._extra, self.nbrs0.idx.shape[1])
             self.nbrs0 = self.model.search.allocate(self.state0.position, extra_capacity=self._extra)
             self._fns.clear()
         self.evaluations += 1
@@ -232,8 +234,6 @@ class Objective:
     def _segments_value_and_grad(self, values: Sequence[float]) -> tuple[float, np.ndarray]:
         """Truncated-horizon gradient (module docstring): a value run up to the window, then segments of
         `chunk_steps` steps, each with its tangent started from zero; overflow re-runs the segment."""
-        from mpsjax.simulate import allocate_neighbors
-
         value_fn, tangent_fn, dloss_fn = self._segment_fns()
         v = jnp.asarray(values, self.model.dtype)
         params = self.params(values)
@@ -254,7 +254,7 @@ class Objective:
                     st1, nb1, d = value_fn(st, nb, v)
                 if not bool(jnp.any(d.overflow)):
                     break
-                extra, grown = extra + max(4, nb.idx.shape[1] // 4), grown + 1
+                extra, grown = grown_capacity(extra, nb.idx.shape[1]), grown + 1
                 if grown > 20:
                     raise CalibrationError(f"steps {k * s_len + 1}..{(k + 1) * s_len}: the neighbour table keeps "
                                            f"overflowing ({nb.idx.shape[1]} slots per row)")

@@ -105,7 +105,7 @@ def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | Non
                 if not d["overflow"].any():
                     break
                 realloc += 1  # re-run the chunk from its start with a larger table (never silently wrong)
-                extra += max(4, nbrs.idx.shape[1] // 4)
+                extra = grown_capacity(extra, nbrs.idx.shape[1])
                 nbrs = allocate_neighbors(model, state, extra, previous=nbrs)
                 if realloc > 50:
                     raise SimulationError(f"step {done}: neighbour list keeps overflowing after {realloc} "
@@ -140,6 +140,12 @@ def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | Non
     probes_out = {name: diag["probes"][:, i] for i, name in enumerate(model.probes.names)} if diag else {}
     return RunResult(model=model, state=state, diagnostics=diag, probes=probes_out, wall_time=wall,
                      reallocations=realloc, path=path)
+
+
+def grown_capacity(extra: int, width: int) -> int:
+    """`extra` slots per row after one more overflow of a table `width` slots wide: a quarter more, at least 4
+    (the one growth rule of every re-run on overflow: runs, sweeps, calibration, the tools)."""
+    return extra + max(4, width // 4)
 
 
 def allocate_neighbors(model: Model, state: ParticleState, extra_capacity: int = 0, previous: object | None = None):

@@ -39,6 +39,7 @@ from mpsjax.simulate import (
     _plan,
     _snapshot,
     allocate_neighbors,
+    grown_capacity,
     open_writer,
     run,
 )
@@ -262,7 +263,7 @@ class _Batch:
             if not overflow.any():
                 return out
             width = self.nbrs.idx.shape[-1]
-            self.extra += max(4, width // 4)
+            self.extra = grown_capacity(self.extra, width)
             self.reallocations += 1
             if self.extra > 50 * width:
                 raise SimulationError("neighbour list keeps overflowing in the batched sweep")
