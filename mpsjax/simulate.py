@@ -179,10 +179,12 @@ def open_writer(model: Model, state: ParticleState, out_dir: str | Path, cfg: Co
 
 def _append(writer, model: Model, d: dict) -> None:
     writer.append_probes(d["time"], {name: d["probes"][:, i] for i, name in enumerate(model.probes.names)})
-    removed = {"removed": d["removed"]} if model.cfg.tank.on_escape == "remove" else {}
+    extra = {"removed": d["removed"]} if model.cfg.tank.on_escape == "remove" else {}
+    if model.multires:  # resolution changes per step: what a pressure event of a multiresolution run lines up with
+        extra["converted"] = d["converted"]
     writer.append_diagnostics(d["time"], ppe_iterations=d["ppe_iterations"], ppe_residual=d["ppe_residual"],
                               ppe_converged=d["ppe_converged"].astype(np.int8), n_surface=d["n_surface"],
-                              max_speed=d["max_speed"], **removed)
+                              max_speed=d["max_speed"], **extra)
     writer.flush()
 
 

@@ -541,6 +541,7 @@ def test_a_small_dam_break_flows_across_the_border_conserving_fluid_volume(tmp_p
     # (a re-allocation recompiles the whole step; before the lattice floors this run needed one)
     assert res.reallocations == 0
     with h5py.File(res.path) as f:
+        np.testing.assert_array_equal(f["diagnostics/converted"][:], d["converted"])  # the events, step by step
         vols = []
         for name in sorted(f["snapshots"]):
             g = f["snapshots"][name]
