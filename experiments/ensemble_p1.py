@@ -3,8 +3,8 @@
     python experiments/ensemble_p1.py --out DIR GROUP=RESULT.h5[,RESULT.h5...] [GROUP=...]
 
 A group is one setting (e.g. multires, fine) and its runs are trajectories of the same chaotic band, such as the
-members of `mpsjax sweep --param fluid.density=996.999,997.0,997.001`. Each completed run is scored as
-`experiments/score_result.py` does (P1 NRMSD of range over tau in [3, 5]); a run that stopped early is listed with
+members of `mpsjax sweep --param fluid.density=996.999,997.0,997.001`. Each completed run is scored by
+`experiments/score_result.py` (P1 NRMSD of range over tau in [3, 5]); a run that stopped early is listed with
 its status and left out of the statistics. Writes DIR/ensemble_p1.json (per run and per group: mean, min, max, and
 each group's mean against the first group's) and DIR/ensemble_p1.png (Cp against tau, every run and the experiment).
 """
@@ -19,7 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from mpsjax.io import read_result
-from mpsjax.metrics import LOBOVSKY_SENSOR1, load_lobovsky_sensor1, pressure_coefficient, score_pressure, tau
+from mpsjax.metrics import load_lobovsky_sensor1, pressure_coefficient, tau
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from score_result import score  # noqa: E402  (the one P1 score of a run: window, filter, reference)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -44,9 +47,8 @@ def main(argv: list[str] | None = None) -> dict:
             t, p = res.probes[args.probe]
             run = {"result": path, "status": res.status, "end_s": float(t[-1]) if len(t) else 0.0}
             if res.status == "completed":
-                s = score_pressure(t, p, rho=a["rho"], g=a["g"], height=a["reference_height"],
-                                   reference=LOBOVSKY_SENSOR1, window=(3.0, 5.0), cutoff_period=0.1)
-                run.update(nrmsd=float(s["nrmsd"]), impact_tau=float(s["impact_tau"]))
+                s = score(path, args.probe)
+                run.update(nrmsd=float(s["nrmsd_range"]), impact_tau=float(s["first_impact_tau"]))
             runs.append(run)
             series.setdefault(name, []).append((tau(t, a["g"], a["reference_height"]),
                                                 pressure_coefficient(p, a["rho"], a["g"], a["reference_height"])))

@@ -31,6 +31,7 @@ def _result(path: Path, cp_offset: float, status: str = "completed", end_tau: fl
     with ResultWriter(path, attrs=attrs, config_yaml="case: synthetic\n", probes={"P1": {"units": "Pa"}},
                       dim=2) as w:
         w.append_probes(t, {"P1": (cp_e[keep] + cp_offset) * RHO * G * H})
+        w.append_diagnostics(t, ppe_iterations=np.full(len(t), 8), ppe_residual=np.full(len(t), 1e-5))
         w.set_status(status)
     return str(path / "result.h5")
 
