@@ -10,8 +10,10 @@ first time after 0.2 s that a bottom probe leaves rho g H +- 5 % / 10 %. Fluid v
 l0)^2 over the fluid particles of every snapshot. RMS fluid speed per snapshot within 6 fine spacings of the border
 (x = fine_region x1) and beyond 12. Strays (multiresolution): fine fluid particles out of the fine box in each
 snapshot, those more than 6 fine spacings out, and those more than 2 out with P = 0 below the top 3 spacings
-(free surface inside the water); their last and largest counts. Writes DIR/multires_hydrostatic.json and
-DIR/multires_hydrostatic.png.
+(free surface inside the water); their last and largest counts, and per snapshot those and every fluid particle
+with P = 0 there (`zero_pressure_snapshots`). Where the run recorded /diagnostics/converted: the one-step jumps of a
+bottom probe over 0.05 rho g H and how many fall at a step with a conversion (`jumps*`, `jump_list`). Writes
+DIR/multires_hydrostatic.json and DIR/multires_hydrostatic.png.
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ def main(argv: list[str] | None = None) -> dict:
         bottom = {k: f[f"probes/{k}/value"][:] for k in ("bottom_fine", "bottom_coarse")}
         levels = {k: f[f"probes/{k}/value"][:] for k in ("level_fine", "level_coarse")}
         vol, times, rms_near, rms_far = [], [], [], []
-        strays = {"fine_out": [], "fine_out_beyond_6": [], "fine_out_zero_pressure": []}
+        strays = {"fine_out": [], "fine_out_beyond_6": [], "fine_out_zero_pressure": [], "zero_pressure_inside": []}
         border = cfg.multires.fine_region[2] if cfg.multires.enabled else 0.5 * cfg.tank.length
         for name in sorted(f["snapshots"]):
             g = f["snapshots"][name]
@@ -73,9 +75,11 @@ def main(argv: list[str] | None = None) -> dict:
                 fine_out = fluid & (spacing < 1.5 * lf) & (out > 0) & (x[:, 1] < cfg.tank.height)  # not parked
                 strays["fine_out"].append(int(fine_out.sum()))
                 strays["fine_out_beyond_6"].append(int(np.sum(fine_out & (out > 6))))
-                strays["fine_out_zero_pressure"].append(int(np.sum(fine_out & (out > 2) & (g["pressure"][:] <= 0)
-                                                                   & (x[:, 1] < cfg.reference_height - 3 * lf))))
+                below = (g["pressure"][:] <= 0) & (x[:, 1] < cfg.reference_height - 3 * lf) & (x[:, 1] > 0)
+                strays["fine_out_zero_pressure"].append(int(np.sum(fine_out & (out > 2) & below)))
+                strays["zero_pressure_inside"].append(int(np.sum(fluid & below)))  # any fluid particle, for comparison
         ms = f["diagnostics/max_speed"][:]
+        converted = f["diagnostics/converted"][:] if "diagnostics/converted" in f else None
     depth = cfg.reference_height  # H, the still-water depth
     rgh = cfg.fluid.density * cfg.fluid.gravity * depth
     late = t >= t[-1] / 2
@@ -86,11 +90,14 @@ def main(argv: list[str] | None = None) -> dict:
            "left_5pct_at_s": _stable_until(t, bottom, rgh, 0.05),
            "left_10pct_at_s": _stable_until(t, bottom, rgh, 0.10),
            **_excursions(t, bottom, rgh),
+           **({} if converted is None else _jumps_at_conversions(t, bottom, rgh, converted)),
            "max_speed": float(ms.max()), "max_speed_late": float(ms[late].max()),
            "volume_change": float(vol[-1] / vol[0] - 1), "volume_max_change": float(np.max(np.abs(
                np.array(vol) / vol[0] - 1))),
            **{f"{k}_final": v[-1] for k, v in strays.items() if v},
            **{f"{k}_max": max(v) for k, v in strays.items() if v},
+           **({"zero_pressure_snapshots": {k: v for k, v in strays.items() if k.endswith("zero_pressure")
+                                           or k == "zero_pressure_inside"}} if strays["fine_out"] else {}),
            "snapshot_times": times, "rms_speed_near_border": rms_near, "rms_speed_far_from_border": rms_far}
     if res is not None:
         out.update(converted=int(d["converted"].sum()), wall_s=wall, reallocations=res.reallocations,
@@ -127,6 +134,24 @@ def _excursions(t: np.ndarray, bottom: dict, rgh: float, settle: float = 0.2) ->
             "steps_beyond_5pct": int(np.sum(np.any(off > 0.05, axis=0))),
             "steps_beyond_10pct": int(np.sum(np.any(off > 0.10, axis=0))),
             "min_over_rho_g_H": float(ratio.min()), "max_over_rho_g_H": float(ratio.max())}
+
+
+def _jumps_at_conversions(t: np.ndarray, bottom: dict, rgh: float, converted: np.ndarray, jump: float = 0.05,
+                          settle: float = 0.2) -> dict:
+    """One-step moves of either bottom probe by more than `jump` rho g H after the start-up transient, lined up with
+    /diagnostics/converted (a conversion acts on the pressure of its own step): how many, how many at a step with a
+    conversion (and upward), the share of all steps with one, and the jumps themselves."""
+    n = min(len(t), len(converted))
+    ratio = np.stack([v[:n] / rgh for v in bottom.values()])
+    step = np.zeros(n)
+    step[1:] = np.diff(ratio, axis=1)[np.argmax(np.abs(np.diff(ratio, axis=1)), axis=0), np.arange(n - 1)]
+    at = np.nonzero((np.abs(step) > jump) & (t[:n] > settle))[0]
+    conv = converted[:n] > 0
+    return {"jumps": int(len(at)), "jumps_at_a_conversion": int(conv[at].sum()),
+            "jumps_at_a_conversion_upward": int(np.sum(conv[at] & (step[at] > 0))),
+            "steps_with_a_conversion": float(conv[t[:n] > settle].mean()),
+            "jump_list": [{"time": float(t[i]), "change": float(step[i]), "after": float(ratio[:, i].min()),
+                           "converted": int(converted[i])} for i in at]}
 
 
 def plot(t, bottom, rgh, times, vol, path: Path) -> None:
