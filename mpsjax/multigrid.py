@@ -141,11 +141,13 @@ class Hierarchy:
 
 def placeholder(layout: MultigridLayout, n: int, dtype) -> Hierarchy:
     """An empty hierarchy of the right shapes for N particles, old enough to be rebuilt at the first step."""
-    stencils = tuple(jnp.zeros((len(lv.offsets),) + lv.shape, dtype) for lv in layout.levels)
+    # built in numpy and put on the device: jnp.zeros and jnp.full compile a program for every shape
+    stencils = tuple(jnp.asarray(np.zeros((len(lv.offsets),) + lv.shape, dtype)) for lv in layout.levels)
     size = layout.levels[-1].size
-    return Hierarchy(cell=jnp.full(n, layout.levels[0].size, jnp.int32), anchor=jnp.full(n, _UNKNOWN_NOT, jnp.int32),
-                     stencils=stencils,
-                     coarse_inverse=jnp.zeros((size, size), dtype), built=jnp.asarray(-(2**30), jnp.int32))
+    return Hierarchy(cell=jnp.asarray(np.full(n, layout.levels[0].size, np.int32)),
+                     anchor=jnp.asarray(np.full(n, _UNKNOWN_NOT, np.int32)), stencils=stencils,
+                     coarse_inverse=jnp.asarray(np.zeros((size, size), dtype)),
+                     built=jnp.asarray(np.int32(-(2**30))))
 
 
 def refreshed(layout: MultigridLayout, hier: Hierarchy, step: jnp.ndarray, every: int, position: jnp.ndarray,

@@ -98,6 +98,7 @@ jax.tree_util.register_dataclass(MappedTable, data_fields=["idx", "parents", "fi
                              meta_fields=["caps"])
 
 
+@jax.jit  # one program where the host calls it (the allocate), not one per operation
 def _box_distances(x: jnp.ndarray, lo: jnp.ndarray, hi: jnp.ndarray):
     """(distance from outside to the box, distance from inside to its boundary); 0 on the other side."""
     outside = jnp.sqrt(jnp.sum(jnp.maximum(jnp.maximum(lo - x, x - hi), 0.0) ** 2, axis=1))
@@ -388,7 +389,7 @@ class BorderMapping:
         mult, extra = self.capacity_multiplier, max(0, extra_capacity)
         act = np.ones(len(x), bool) if active is None else np.asarray(active)
         xn = np.asarray(x)
-        seen_by_coarse = np.asarray((jnp.arange(len(xn)) >= self.n_fine) | jax.jit(self.simplify)(x, jnp.asarray(act)))
+        seen_by_coarse = (np.arange(len(xn)) >= self.n_fine) | np.asarray(jax.jit(self.simplify)(x, jnp.asarray(act)))
         fine = np.arange(len(xn)) < self.n_fine
         cell_f = int(np.ceil(self._densest(self.grid_fine, xn[act], xn[fine & act], self.radius_fine,
                                            self.l_fine) * mult)) + extra

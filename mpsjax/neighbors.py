@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import math
 from dataclasses import dataclass
@@ -136,14 +137,17 @@ class CellGrid:
 
     shape: tuple[int, ...]
     side: float
-    shifts: np.ndarray  # (3^d, d) neighbouring-cell offsets
 
     @classmethod
     def over(cls, box: np.ndarray, radius: float) -> CellGrid:
         shape = tuple(max(1, int(np.floor(b / radius))) for b in np.asarray(box))
         side = float(max(np.asarray(box)[k] / shape[k] for k in range(len(shape))))
-        shifts = np.array(list(itertools.product((-1, 0, 1), repeat=len(shape))), dtype=np.int32)
-        return cls(shape=shape, side=side, shifts=shifts)
+        return cls(shape=shape, side=side)
+
+    @property
+    def shifts(self) -> np.ndarray:
+        """(3^d, d) neighbouring-cell offsets (a property, so the grid hashes: a static argument of jit)."""
+        return np.array(list(itertools.product((-1, 0, 1), repeat=len(self.shape))), dtype=np.int32)
 
     def cells(self, x: jnp.ndarray) -> jnp.ndarray:
         """(N, d) integer cell of every position (clipped into the grid)."""
@@ -162,7 +166,6 @@ class StripGrid:
     side: float  # column side
     slices: int  # slices of each column along the last axis
     height: float  # slice height
-    shifts: np.ndarray  # (5^(d-1), d-1) neighbouring-column offsets
 
     @classmethod
     def over(cls, box: np.ndarray, radius: float) -> StripGrid:
@@ -170,9 +173,13 @@ class StripGrid:
         columns = tuple(max(1, int(np.floor(2.0 * b / radius))) for b in box[:-1])
         side = float(max(box[a] / columns[a] for a in range(len(columns))))
         height = radius / 8.0
-        shifts = np.array(list(itertools.product(range(-2, 3), repeat=len(columns))), dtype=np.int32)
-        return cls(columns=columns, side=side, slices=max(1, int(np.ceil(box[-1] / height))), height=height,
-                   shifts=shifts.reshape(len(shifts), len(columns)))
+        return cls(columns=columns, side=side, slices=max(1, int(np.ceil(box[-1] / height))), height=height)
+
+    @property
+    def shifts(self) -> np.ndarray:
+        """(5^(d-1), d-1) neighbouring-column offsets (a property, so the grid hashes: a static argument of jit)."""
+        shifts = np.array(list(itertools.product(range(-2, 3), repeat=len(self.columns))), dtype=np.int32)
+        return shifts.reshape(len(shifts), len(self.columns))
 
     def keys(self, x: jnp.ndarray, eligible: jnp.ndarray | None = None) -> jnp.ndarray:
         """(N,) sort key of every position: its flat column, then its slice (both clipped into the grid); points
@@ -214,9 +221,14 @@ class StripGrid:
 def _strip_counts(grid: StripGrid, x: np.ndarray, radius: float, queries: np.ndarray | None = None) -> int:
     """Largest run of one column around any query (default: every point): the strip capacity a table needs."""
     x = jnp.asarray(x)
-    q = x if queries is None else jnp.asarray(queries)
-    start, stop = grid.runs(q, grid.first_of_keys(grid.keys(x)), radius)
-    return int(jnp.max(stop - start, initial=0))
+    return int(_longest_run(grid, x, x if queries is None else jnp.asarray(queries), radius))
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "radius"))
+def _longest_run(grid: StripGrid, x: jnp.ndarray, queries: jnp.ndarray, radius: float) -> jnp.ndarray:
+    # one program, cached by shape: op by op the count compiled some 15 small programs at every allocate
+    start, stop = grid.runs(queries, grid.first_of_keys(grid.keys(x)), radius)
+    return jnp.max(stop - start, initial=0)
 
 
 def build_strip_table(grid: StripGrid, x: jnp.ndarray, radius: float, capacity: int, width: int):
@@ -360,6 +372,11 @@ def build_pairs(grid: CellGrid | StripGrid, queries: jnp.ndarray, points: jnp.nd
     return idx, overflow
 
 
+# the allocate's builds, compiled once per grid, shape and capacities (the grids hash: static arguments)
+_build_table_jit = jax.jit(build_table, static_argnums=(0, 2, 3, 4))
+_near_rows_jit = jax.jit(near_rows, static_argnums=(2, 3))
+
+
 def moved_past_half_skin(x: jnp.ndarray, reference: jnp.ndarray, skin: float) -> jnp.ndarray:
     """True when some particle moved skin/2 or more since `reference` (or a position is not finite): a table built
     with radius cutoff + skin is then no longer sure to hold every pair closer than cutoff."""
@@ -426,10 +443,10 @@ class NeighborSearch:
                        + max(0, extra_capacity))
 
         def build(width: int):  # jitted: op by op, the build compiles some 140 small programs (8 s at 8 904)
-            return jax.jit(lambda y: build_table(self.grid, y, radius, cell_cap, width))(x)
+            return _build_table_jit(self.grid, x, radius, cell_cap, width)
 
         def sized(probe: jnp.ndarray, most: int) -> int:  # slots for the densest row of a roomy probe table
-            densest = int(jnp.max(jnp.sum(probe < x.shape[0], axis=1)))
+            densest = int(np.max(np.sum(np.asarray(probe) < x.shape[0], axis=1)))
             return max(1, min(most, int(densest * self.capacity_multiplier) + extra_capacity))
 
         idx, overflow = build(sized(build(cell_cap * len(self.grid.shifts))[0], x.shape[0] - 1))
@@ -438,7 +455,7 @@ class NeighborSearch:
             r_near = self.near_cutoff + self.skin
 
             def pack(width: int):
-                return jax.jit(lambda y, i: near_rows(y, i, r_near, width))(x, idx)
+                return _near_rows_jit(x, idx, r_near, width)
 
             near, short = pack(sized(pack(idx.shape[1])[0], idx.shape[1]))
             overflow = overflow | short

@@ -36,9 +36,9 @@ def _block(perturb=0.0, seed=0, length=0.4, height=0.3, border=0.2):
 
 
 def _pnd(pos, mapping, table):
-    pairs = mapping.pairs(jnp.asarray(pos), table)
     re = jnp.asarray(2.1 * L0 * mapping.scale)[:, None]
-    return np.asarray(number_density(pairs.weight(re))) / lattice_constants(2.1, 1.0).n0
+    n = jax.jit(lambda x, t: number_density(mapping.pairs(x, t).weight(re)))(jnp.asarray(pos), table)  # one program
+    return np.asarray(n) / lattice_constants(2.1, 1.0).n0
 
 
 def _regions(pos, nf, length=0.4, height=0.3, border=0.2):
@@ -509,11 +509,12 @@ def test_a_map_rebuild_enters_the_pnd_source_over_the_blend_time_not_at_once():
     s1, t1, _ = step(state, old, params)
     re_n = row_constants(model).re_pnd
 
+    @jax.jit
     def pnd(x, table):
-        return np.asarray(number_density(model.search.pairs(x, table).weight(re_n)))
+        return number_density(model.search.pairs(x, table).weight(re_n))
 
     # r^t of the step = the state's positions (still water: u = 0, r* = r^t + dt^2 g, r^t = r* - dt u*)
-    jump = pnd(state.position, t1) - pnd(state.position, old)
+    jump = np.asarray(pnd(state.position, t1) - pnd(state.position, old))
     held = np.asarray(t1.pnd_offset)
     act = np.asarray(s1.active)
     assert np.abs(jump[act]).max() > 0.05 * model.c_pnd.n0  # the rebuild changed some PND by more than 5 %
