@@ -153,8 +153,9 @@ class MultiresConfig:
                                                            "(the rest wait a step)")
     split: str = _spec("clear", choices=("clear", "lattice"),
                        doc="children of a coarse particle that entered the fine box: clear = the 2x2 pattern "
-                           "(turned, or moved by l0/4) farthest from the fine particles already there; lattice = "
-                           "always at +-l0/2 around it")
+                           "(turned, or moved by l0/4) farthest from the fine particles already there, and a merge "
+                           "waits while its centroid lies within l0 of a coarse particle; lattice = always at "
+                           "+-l0/2 around it, merges at once")
     border_pnd: float = _spec(0.0, lo=0.0, hi=1.0, doc="factor on the PND term of the source (Eqs. 1-4) within "
                                                         "border_band: a PND measured through the map is no "
                                                         "density measure to correct (1 = as elsewhere)")

@@ -60,6 +60,7 @@ CORE = (0.2, 0.4)  # ... and is gone, whatever its share, once one is this close
 STRAY_PRIORITY = 16.0  # a strayed representative's head start, in l_fine^2: more than any squared distance to a node
 STRAYS = 32  # fine particles out of the box that the band reaches around (the farthest out, `_near_strays`)
 STRAY_ROOM = 4  # room in the band, at allocate, for this many more strays than it finds
+MERGE_CLEAR = 1.0  # a merge waits while a coarse particle is closer than this (l_fine) to its centroid
 STICKY_EDGE = 0.15  # an edge of the last map counts this fraction shorter (keeps a diagonal until it is clearly long)
 
 
@@ -591,7 +592,8 @@ def convert(mapping: BorderMapping, fluid_slot: np.ndarray, position: jnp.ndarra
     the fine box becomes four fine ones on a 2x2 lattice of spacing l0 around it with its velocity (mass and momentum
     conserved). Without `table` the four sit at +-l0/2 (centre of mass conserved too); with the step's map `table`
     the pattern is the one of `SPLIT_PATTERNS` that keeps the four farthest from the fine particles already there
-    (`_child_sites`). Slots come from the spare (inactive) fluid slots of each resolution; freed slots are parked at
+    (`_child_sites`), and a merge waits while its centroid lies within MERGE_CLEAR l0 of a coarse particle
+    (`_merge_clear`). Slots come from the spare (inactive) fluid slots of each resolution; freed slots are parked at
     `park`. At most `max_per_step` of each kind per step; the rest wait for the next step.
     """
     n = position.shape[0]
@@ -639,6 +641,8 @@ def _merge_split(mapping: BorderMapping, fluid, fine, leave, enter, position, ve
     (cslot,) = jnp.nonzero(free_c, size=g, fill_value=n)
     ok_g = (jnp.arange(g) < jnp.sum(leader)) & (cslot < n)
     member = (sk < nb) & (count >= 4) & (rank < 4) & (gid < g)
+    if table is not None:
+        ok_g = ok_g & _merge_clear(mapping, x, order, leader, active, table, g)
     member = member & ok_g[jnp.clip(gid, 0, g - 1)]
     seg = jnp.where(member, gid, g)
 
@@ -678,6 +682,27 @@ def _merge_split(mapping: BorderMapping, fluid, fine, leave, enter, position, ve
     return Conversion(position=x, velocity=u, pressure=p, pnd=nt, active=act,
                       merged=jnp.sum(ok_g).astype(jnp.int32), split=jnp.sum(ok_s).astype(jnp.int32),
                       out_of_slots=short)
+
+
+def _merge_clear(mapping: BorderMapping, x: jnp.ndarray, order: jnp.ndarray, leader: jnp.ndarray,
+                 active: jnp.ndarray, table: MappedTable, g: int) -> jnp.ndarray:
+    """(G,) True where the centroid of merge group k lies at least MERGE_CLEAR l_fine from every real coarse particle.
+
+    A merge at the free surface can put the new coarse particle almost on top of one already there (0.07 l_fine in
+    the still-water run that blew up, 2026-12-22): both are surface particles with P = 0, nothing parts them, and
+    once their PND marks them inside the water the PPE answers the overlap with some 10^4 Pa and throws them out
+    (0.3 -> 5.7 m/s in one step). Such a group waits, as fine particles, until the coarse particle has moved on.
+    The coarse particles near the centroid are read from the four members' map rows (a fine row lists the coarse
+    particles within the fine radius; the centroid is within 1.5 l_fine of every member)."""
+    n, nf = x.shape[0], mapping.n_fine
+    (lead,) = jnp.nonzero(leader, size=g, fill_value=0)  # sorted position of each group's first member, gid order
+    members = order[jnp.clip(lead[:, None] + jnp.arange(4), 0, n - 1)]  # (G, 4)
+    centre = jnp.mean(x[members], axis=1)
+    rows = table.idx[members].reshape(g, -1)
+    real = jnp.clip(rows, 0, n - 1)
+    coarse = (rows >= nf) & (rows < n) & active[real]
+    d2 = jnp.sum((x[real] - centre[:, None]) ** 2, axis=-1)
+    return ~jnp.any(coarse & (d2 < (MERGE_CLEAR * mapping.l_fine) ** 2), axis=1)
 
 
 def _split_patterns() -> np.ndarray:

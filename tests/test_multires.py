@@ -472,6 +472,30 @@ def test_neighbouring_splits_place_their_children_clear_of_each_other():
     assert np.linalg.norm(a[:, None] - b[None], axis=-1).min() < 0.2 * L0  # chosen alone, they would collide
 
 
+@pytest.mark.parametrize("offset, merges", [(0.3, False), (1.5, True)])
+def test_a_merge_waits_while_its_centroid_lies_on_a_coarse_particle(offset, merges):
+    """A merge at the surface once put its coarse particle 0.07 l0 from another (the still-water run that blew up,
+    2026-12-22): with the map, a group whose centroid is within l0 of a coarse particle waits as fine particles."""
+    from mpsjax.multires import convert
+
+    nf, nc = 4, 2
+    mapping = BorderMapping.create(np.zeros(2) - 0.1, np.ones(2), lo=np.array([-np.inf, -np.inf]),
+                                   hi=np.array([0.2, np.inf]), l_fine=L0, n_fine=nf, n_particles=nf + nc,
+                                   re_max=3.1, skin=0.0, capacity_multiplier=1.3)
+    x = np.array([[0.2251, 0.1049], [0.2352, 0.1052], [0.2249, 0.1151], [0.2348, 0.1148], [0.0, 0.0], [-0.5, -0.5]])
+    x[4] = x[:4].mean(0) + [0.0, offset * L0]  # a coarse particle above the centroid of the four
+    active = np.array([True] * 5 + [False])  # one spare coarse slot
+    table = mapping.allocate(jnp.asarray(x), active=jnp.asarray(active))
+    args = (jnp.asarray(x), jnp.zeros((6, 2)), jnp.zeros(6), None, jnp.asarray(active))
+    park = np.array([-0.5, -0.5])
+    with_map = jax.jit(lambda *a, t: convert(mapping, np.ones(6, bool), *a, park, 8, t))(*args, t=table)
+    without = jax.jit(lambda *a: convert(mapping, np.ones(6, bool), *a, park, 8))(*args)
+    assert int(without.merged) == 1  # without the map (split: lattice) a merge is never held back
+    assert int(with_map.merged) == int(merges) and not bool(with_map.out_of_slots)
+    act = np.asarray(with_map.active)
+    assert act[:4].all() != merges and act[5] == merges
+
+
 def test_conversion_waits_and_says_so_when_no_spare_slot_is_left():
     from mpsjax.multires import convert
 
