@@ -30,7 +30,7 @@ from mpsjax import multires  # noqa: E402
 from mpsjax.config import load_config  # noqa: E402
 from mpsjax.geometry import FLUID  # noqa: E402
 from mpsjax.model import build_model  # noqa: E402
-from mpsjax.simulate import allocate_neighbors, grown_capacity  # noqa: E402
+from mpsjax.simulate import allocate_neighbors, run_growing  # noqa: E402
 from mpsjax.step import make_step, row_constants  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,16 +64,9 @@ def main(argv: list[str] | None = None) -> dict:
 
     events, last, reallocations = [], None, 0
     for _ in range(int(round(cfg.time.end / cfg.time.dt))):
-        extra = 0
-        while True:  # an overflowed map is re-allocated and the step re-run, as `mpsjax run` does per chunk
-            old = nbrs
-            new_state, new_nbrs, d = step(state, nbrs, params)
-            if not bool(d.overflow):
-                break
-            reallocations += 1
-            extra = grown_capacity(extra, nbrs.idx.shape[1])
-            nbrs = allocate_neighbors(model, state, extra, previous=nbrs)
-        state, nbrs = new_state, new_nbrs
+        # an overflowed map is re-allocated and the step re-run, as `mpsjax run` does per chunk
+        old, (state, nbrs, d), grown = run_growing(step, model, state, nbrs, params)
+        reallocations += grown
         probe = float(d.probes[0]) / scale
         jumped = last is not None and abs(probe - last) > args.jump
         last = probe

@@ -30,7 +30,7 @@ from mpsjax import multires  # noqa: E402
 from mpsjax.config import load_config  # noqa: E402
 from mpsjax.geometry import FLUID  # noqa: E402
 from mpsjax.model import build_model  # noqa: E402
-from mpsjax.simulate import _plan, _to_numpy, allocate_neighbors, grown_capacity, make_chunk  # noqa: E402
+from mpsjax.simulate import _plan, _to_numpy, allocate_neighbors, make_chunk, run_growing  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -62,15 +62,8 @@ def main(argv: list[str] | None = None) -> dict:
         nonlocal state, nbrs, done
         if n not in chunks:
             chunks[n] = jax.jit(make_chunk(model, n))
-        extra = 0
-        while True:
-            new_state, new_nbrs, diags = chunks[n](state, nbrs, params)
-            d = _to_numpy(diags, done)
-            if not d["overflow"].any():
-                break
-            extra = grown_capacity(extra, nbrs.idx.shape[1])
-            nbrs = allocate_neighbors(model, state, extra, previous=nbrs)
-        state, nbrs = new_state, new_nbrs
+        _, (state, nbrs, diags), _ = run_growing(chunks[n], model, state, nbrs, params, where=f"step {done}")
+        d = _to_numpy(diags, done)
         done += n
         return d
 

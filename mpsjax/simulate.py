@@ -98,18 +98,10 @@ def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | Non
             n = min(per_chunk, n_total - done)
             if n not in chunks:
                 chunks[n] = jax.jit(make_chunk(model, n))
-            extra = 0
-            while True:
-                new_state, new_nbrs, diags = chunks[n](state, nbrs, params)
-                d = _to_numpy(diags, done)
-                if not d["overflow"].any():
-                    break
-                realloc += 1  # re-run the chunk from its start with a larger table (never silently wrong)
-                extra = grown_capacity(extra, nbrs.idx.shape[1])
-                nbrs = allocate_neighbors(model, state, extra, previous=nbrs)
-                if realloc > 50:
-                    raise SimulationError(f"step {done}: neighbour list keeps overflowing after {realloc} "
-                                          "re-allocations")
+            nbrs, (new_state, new_nbrs, diags), grown = run_growing(chunks[n], model, state, nbrs, params,
+                                                                    where=f"step {done}")
+            realloc += grown
+            d = _to_numpy(diags, done)
             k, msg, fail_run = _first_failure(d, model, fail_run, cfg.pressure.max_failed_steps)
             if k is not None:
                 d = {key: v[: k + 1] for key, v in d.items()}
@@ -140,6 +132,27 @@ def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | Non
     probes_out = {name: diag["probes"][:, i] for i, name in enumerate(model.probes.names)} if diag else {}
     return RunResult(model=model, state=state, diagnostics=diag, probes=probes_out, wall_time=wall,
                      reallocations=realloc, path=path)
+
+
+MAX_REALLOCATIONS = 10  # growths of one table in a row before a run stops: each adds a quarter of its width
+
+
+def run_growing(fn: Callable, model: Model, state: ParticleState, nbrs, params: Params,
+                where: str = "") -> tuple[object, tuple, int]:
+    """`fn(state, nbrs, params)` (a jitted chunk or step), re-run from its start with a larger table at `state`
+    while any of its steps overflowed, so that nothing is ever silently wrong.
+
+    Returns the table it ran with, `fn`'s outputs and the re-allocations it took; the one re-run loop of
+    `mpsjax run` and the step-by-step tools."""
+    extra = 0
+    for grown in range(MAX_REALLOCATIONS + 1):
+        out = fn(state, nbrs, params)
+        if not np.asarray(out[2].overflow).any():
+            return nbrs, out, grown
+        extra = grown_capacity(extra, nbrs.idx.shape[1])
+        nbrs = allocate_neighbors(model, state, extra, previous=nbrs)
+    raise SimulationError(f"{where or 'a chunk'}: the neighbour table keeps overflowing after {MAX_REALLOCATIONS} "
+                          f"re-allocations in a row ({nbrs.idx.shape[1]} slots per row)")
 
 
 def grown_capacity(extra: int, width: int) -> int:

@@ -50,3 +50,30 @@ def test_neighbour_overflow_is_detected_and_the_chunk_rerun():
     assert tight.reallocations >= 1 and roomy.reallocations == 0
     assert not tight.diagnostics["overflow"].any()
     np.testing.assert_allclose(tight.probes["bottom"], roomy.probes["bottom"], rtol=1e-6, atol=1e-3)
+
+
+def test_a_table_that_keeps_overflowing_stops_the_run_with_a_clear_message():
+    """Each re-run grows the table (a quarter of its width more) until MAX_REALLOCATIONS in a row, then stops."""
+    from types import SimpleNamespace
+
+    from mpsjax.model import build_model
+    from mpsjax.simulate import MAX_REALLOCATIONS, SimulationError, allocate_neighbors, run_growing
+
+    model, state, params = build_model(_case("P-PND-DF"))
+    widths = []
+
+    def always_overflows(st, nb, p):
+        widths.append(nb.idx.shape[1])
+        return st, nb, SimpleNamespace(overflow=np.array([False, True]))
+
+    with pytest.raises(SimulationError, match=r"step 7: the neighbour table keeps overflowing after 10 re-allocations"):
+        run_growing(always_overflows, model, state, allocate_neighbors(model, state), params, where="step 7")
+    assert len(widths) == MAX_REALLOCATIONS + 1
+    assert all(b >= a + max(4, a // 4) for a, b in zip(widths, widths[1:], strict=False))
+
+    def fine(st, nb, p):
+        return st, nb, SimpleNamespace(overflow=np.array([False, False]))
+
+    nbrs = allocate_neighbors(model, state)
+    used, _, grown = run_growing(fine, model, state, nbrs, params)
+    assert grown == 0 and used is nbrs
