@@ -4,9 +4,12 @@
 
 A group is one setting (e.g. multires, fine) and its runs are trajectories of the same chaotic band, such as the
 members of `mpsjax sweep --param fluid.density=996.999,997.0,997.001`. Each completed run is scored by
-`experiments/score_result.py` (P1 NRMSD of range over tau in [3, 5]); a run that stopped early is listed with
-its status and left out of the statistics. Writes DIR/ensemble_p1.json (per run and per group: mean, min, max, and
-each group's mean against the first group's) and DIR/ensemble_p1.png (Cp against tau, every run and the experiment).
+`experiments/score_result.py` (P1 NRMSD of range over tau in [3, 5]), with its two parts: `bias`, the constant
+offset of the run from the experiment, and `nrmsd_lowpass`, the NRMSD of its 0.1-tau moving average (the
+oscillation averaged out). A run that stopped early is listed with its status and left out of the statistics.
+Writes DIR/ensemble_p1.json (per run and per group: mean, min, max of the NRMSD, the means of both parts, and each
+group's mean NRMSD against the first group's) and DIR/ensemble_p1.png (Cp against tau, every run and the
+experiment).
 """
 
 from __future__ import annotations
@@ -19,10 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from mpsjax.io import read_result
-from mpsjax.metrics import load_lobovsky_sensor1, pressure_coefficient, tau
+from mpsjax.metrics import load_lobovsky_sensor1, moving_average, pressure_coefficient, tau
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from score_result import score  # noqa: E402  (the one P1 score of a run: window, filter, reference)
+
+CUTOFF_TAU = 0.1  # the moving average of score_result's low-pass NRMSD and oscillation measure
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -48,14 +53,19 @@ def main(argv: list[str] | None = None) -> dict:
             run = {"result": path, "status": res.status, "end_s": float(t[-1]) if len(t) else 0.0}
             if res.status == "completed":
                 s = score(path, args.probe)
-                run.update(nrmsd=float(s["nrmsd_range"]), impact_tau=float(s["first_impact_tau"]))
+                run.update(nrmsd=float(s["nrmsd_range"]), bias=float(s["bias"]),
+                           nrmsd_lowpass=float(s["nrmsd_lowpass"]), impact_tau=float(s["first_impact_tau"]))
             runs.append(run)
             series.setdefault(name, []).append((tau(t, a["g"], a["reference_height"]),
                                                 pressure_coefficient(p, a["rho"], a["g"], a["reference_height"])))
-        scores = [r["nrmsd"] for r in runs if "nrmsd" in r]
+        done = [r for r in runs if "nrmsd" in r]
+        scores = [r["nrmsd"] for r in done]
         out["groups"][name] = {"runs": runs, "completed": len(scores),
                                **({"nrmsd_mean": float(np.mean(scores)), "nrmsd_min": float(min(scores)),
-                                   "nrmsd_max": float(max(scores))} if scores else {})}
+                                   "nrmsd_max": float(max(scores)),
+                                   "bias_mean": float(np.mean([r["bias"] for r in done])),
+                                   "nrmsd_lowpass_mean": float(np.mean([r["nrmsd_lowpass"] for r in done]))}
+                                  if scores else {})}
     first = next(iter(out["groups"].values()))
     for g in out["groups"].values():
         if "nrmsd_mean" in g and "nrmsd_mean" in first:
@@ -74,19 +84,31 @@ def plot(series: dict, out: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 4.5), constrained_layout=True)
+    fig, (ax, lo) = plt.subplots(2, 1, figsize=(9, 8), constrained_layout=True)
     tau_e, cp_e = load_lobovsky_sensor1()
-    ax.plot(tau_e, cp_e, color="k", lw=1.2, label="experiment (Lobovsky et al. 2014)")
+    for a in (ax, lo):
+        a.plot(tau_e, cp_e, color="k", lw=1.2, label="experiment (Lobovsky et al. 2014)")
+        a.axvspan(3.0, 5.0, color="0.9", zorder=0)
+        a.set_xlabel("tau = t sqrt(g/H)")
+        a.set_ylabel("Cp = p / (rho g H)")
     for (name, runs), colour in zip(series.items(), ("tab:blue", "tab:orange", "tab:green", "tab:red"), strict=False):
         g = out["groups"][name]
-        label = f"{name}: NRMSD {g['nrmsd_mean']:.3f} mean of {g['completed']}" if "nrmsd_mean" in g else name
+        done = "nrmsd_mean" in g
+        label = f"{name}: NRMSD {g['nrmsd_mean']:.3f} mean of {g['completed']}" if done else name
+        low_label = (f"{name}: bias {g['bias_mean']:+.3f} of range, low-pass NRMSD {g['nrmsd_lowpass_mean']:.3f}"
+                     if done else name)
         for k, (t, cp) in enumerate(runs):
             ax.plot(t, cp, color=colour, lw=0.6, alpha=0.7, label=label if k == 0 else None)
-    ax.axvspan(3.0, 5.0, color="0.9", zorder=0)
+            if len(t) > 2 * CUTOFF_TAU / max(float(np.median(np.diff(t))), 1e-12):
+                tl, low = moving_average(t, cp, CUTOFF_TAU)
+                lo.plot(tl, low, color=colour, lw=1.0, alpha=0.8, label=low_label if k == 0 else None)
     ax.set_xlim(0, 8)
-    ax.set_xlabel("tau = t sqrt(g/H)")
-    ax.set_ylabel("Cp = p / (rho g H)")
+    ax.set_title("P1, every run")
+    lo.set_xlim(2.5, 6.0)
+    lo.set_ylim(0.0, 2.0)
+    lo.set_title(f"the same, averaged over {CUTOFF_TAU} tau (what is left once the oscillation is averaged out)")
     ax.legend(fontsize=8)
+    lo.legend(fontsize=8)
     fig.savefig(path, dpi=120)
     plt.close(fig)
 

@@ -25,6 +25,7 @@ def score(path: str, probe: str = "P1") -> dict:
     return {"result": path, "status": res.status, "n_particles": int(a.get("n_particles", -1)),
             "particle_spacing": a["particle_spacing"], "dt": a["dt"], "source": a.get("source"),
             "nrmsd_range": s["nrmsd"], "nrmsd_max": s["nrmsd_max"],
+            "bias": s["bias"], "nrmsd_lowpass": s["nrmsd_lowpass"],
             "first_impact_tau": s["impact_tau"],
             "first_impact_tau_exp": first_impact_time(tau_e, cp_e, 0.5),
             "oscillation": s["oscillation"],

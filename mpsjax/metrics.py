@@ -22,9 +22,11 @@ __all__ = [
     "load_lobovsky_sensor1",
     "load_martin_moyce",
     "load_reference",
+    "moving_average",
     "nrmsd",
     "oscillation_measure",
     "pressure_coefficient",
+    "score_pressure",
     "surge_front_error",
     "surge_front_errors",
     "tau",
@@ -123,7 +125,9 @@ def nrmsd(
 
     Evaluated on the experimental samples with t_exp in [w0, w1] (non-finite ones dropped); the numerical
     series is linearly interpolated to them. RMSD = sqrt(mean((num - exp)^2)). Returns
-    {"range": RMSD/(max - min of exp), "max": RMSD/max|exp|, "rmsd": RMSD, "n": number of samples}.
+    {"range": RMSD/(max - min of exp), "max": RMSD/max|exp|, "rmsd": RMSD, "n": number of samples,
+    "bias": mean(num - exp)/(max - min of exp)}: the part of "range" that is a constant offset, since
+    range^2 = bias^2 + (the rest)^2.
     A numerical series falling short of the window samples by at most one of its own median time steps is
     accepted (its end value is held); anything shorter raises ValueError, as does a window with < 2 samples.
     NaN in the numerical series (a diverged run) propagates into the result.
@@ -158,6 +162,7 @@ def nrmsd(
         "max": rmsd / peak if peak > 0 else float("nan"),
         "rmsd": rmsd,
         "n": n,
+        "bias": float(np.mean(diff)) / span if span > 0 else float("nan"),
     }
 
 
@@ -215,14 +220,40 @@ def oscillation_measure(
     n = int(np.floor((w1 - w0) / dt)) + 1
     grid = w0 + dt * np.arange(n)
     yu = np.interp(grid, ta, ya)
-    width = max(1, round(cutoff_period / dt))
-    width += 1 - width % 2  # odd, so the average is centred on a sample
+    width = _odd_width(cutoff_period, dt)
     if width >= n:
         raise ValueError("cutoff_period covers the whole window")
     low = np.convolve(yu, np.full(width, 1.0 / width), mode="valid")
     half = width // 2
     high = yu[half : n - half] - low
     return float(np.sqrt(np.mean(high**2)))
+
+
+def _odd_width(cutoff_period: float, dt: float) -> int:
+    """Samples of a centred moving average of length ``cutoff_period`` at step dt: odd, at least 1."""
+    width = max(1, round(cutoff_period / dt))
+    return width + 1 - width % 2
+
+
+def moving_average(t: np.ndarray, y: np.ndarray, cutoff_period: float) -> tuple[np.ndarray, np.ndarray]:
+    """The low-pass part of y that `oscillation_measure` removes: y resampled on a uniform grid with its
+    median time step, then a centred moving average over ``cutoff_period``. Returns (times, values) only where
+    the whole averaging kernel lies inside the series, so the ends lose cutoff_period/2 each."""
+    ta, ya = np.asarray(t, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    _check_series("series", ta, ya)
+    if not cutoff_period > 0:
+        raise ValueError(f"cutoff_period must be positive, got {cutoff_period}")
+    dt = float(np.median(np.diff(ta))) if ta.size > 1 else 0.0
+    if not dt > 0:
+        raise ValueError("series needs at least 2 samples and a positive median time step")
+    n = int(np.floor((ta[-1] - ta[0]) / dt)) + 1
+    grid = ta[0] + dt * np.arange(n)
+    width = _odd_width(cutoff_period, dt)
+    if width >= n:
+        raise ValueError(f"cutoff_period {cutoff_period} covers the whole series")
+    low = np.convolve(np.interp(grid, ta, ya), np.full(width, 1.0 / width), mode="valid")
+    half = width // 2
+    return grid[half : n - half], low
 
 
 def surge_front_errors(
@@ -293,10 +324,14 @@ def score_pressure(t: np.ndarray, p: np.ndarray, *, rho: float, g: float, height
                    cutoff_period: float = 0.1) -> dict[str, float]:
     """Scores of one wall-pressure series in Cp(tau): NRMSD against `reference` (a tau,cp csv) over `window`,
     the oscillation measure over `window` (cutoff in tau), the peak Cp and its tau, and the first tau where
-    Cp reaches 0.5. Values that cannot be computed (no reference, window not covered) are nan."""
+    Cp reaches 0.5. The NRMSD is split in two parts: "bias", its constant offset (mean of num - exp over the
+    range), and "nrmsd_lowpass", the NRMSD of the series' `moving_average` over `cutoff_period`, i.e. what is
+    left once the oscillation is averaged out (nan where the series does not reach half a cutoff beyond the
+    window). Values that cannot be computed (no reference, window not covered) are nan."""
     ta, cp = tau(t, g, height), pressure_coefficient(p, rho, g, height)
-    out = {"nrmsd": float("nan"), "nrmsd_max": float("nan"), "oscillation": float("nan"),
-           "peak_cp": float("nan"), "peak_tau": float("nan"), "impact_tau": float("nan")}
+    out = {"nrmsd": float("nan"), "nrmsd_max": float("nan"), "bias": float("nan"), "nrmsd_lowpass": float("nan"),
+           "oscillation": float("nan"), "peak_cp": float("nan"), "peak_tau": float("nan"),
+           "impact_tau": float("nan")}
     if ta.size == 0:
         return out
     finite = np.isfinite(cp)
@@ -308,7 +343,11 @@ def score_pressure(t: np.ndarray, p: np.ndarray, *, rho: float, g: float, height
     if not covered:
         return out
     if reference is not None:
-        err = nrmsd(ta, cp, *load_reference(reference), window)
-        out["nrmsd"], out["nrmsd_max"] = err["range"], err["max"]
+        ref = load_reference(reference)
+        err = nrmsd(ta, cp, *ref, window)
+        out["nrmsd"], out["nrmsd_max"], out["bias"] = err["range"], err["max"], err["bias"]
+        tl, low = moving_average(ta, cp, cutoff_period)
+        if tl[0] <= window[0] and tl[-1] >= window[1]:
+            out["nrmsd_lowpass"] = nrmsd(tl, low, *ref, window)["range"]
     out["oscillation"] = oscillation_measure(ta, cp, window, cutoff_period)
     return out

@@ -49,7 +49,7 @@ BATCHED_KEYS = PARAM_KEYS  # config keys that only change Params: one batched co
 VECTORIZE = ("auto", "vmap", "map")  # forms of the batched computation (module docstring)
 SUMMARY_COLUMNS = ["result", "nrmsd", "peak_cp", "peak_tau", "oscillation", "wall_s", "status", "mode",
                    "dt_over_l0", "n_particles", "steps", "ppe_iterations_mean", "nrmsd_max", "impact_tau",
-                   "message"]
+                   "bias", "nrmsd_lowpass", "message"]
 
 
 @dataclass

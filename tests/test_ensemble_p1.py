@@ -49,6 +49,11 @@ def test_ensemble_scores_each_completed_run_and_compares_the_group_means(tmp_pat
     window = (tau_e >= 3.0) & (tau_e <= 5.0)
     expected = 0.1 / np.ptp(cp_e[window])  # NRMSD of range of a constant offset
     assert abs(shifted["nrmsd_mean"] - expected) < 1e-6 * expected
+    # a constant offset is all bias, and averaging the series over 0.1 tau leaves it (the experiment's own
+    # wiggles, smoothed, move the low-pass score by a little)
+    assert abs(shifted["bias_mean"] - expected) < 1e-6 * expected
+    assert abs(shifted["nrmsd_lowpass_mean"] - expected) < 0.1 * expected
+    assert abs(ref["bias_mean"]) < 1e-9
     assert shifted["mean_over_first_group_mean"] > 1e6
     assert json.loads((tmp_path / "out" / "ensemble_p1.json").read_text())["groups"]["shifted"]["completed"] == 1
     assert (tmp_path / "out" / "ensemble_p1.png").stat().st_size > 0

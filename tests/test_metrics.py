@@ -10,9 +10,11 @@ from mpsjax.metrics import (
     load_lobovsky_sensor1,
     load_martin_moyce,
     load_reference,
+    moving_average,
     nrmsd,
     oscillation_measure,
     pressure_coefficient,
+    score_pressure,
     surge_front_error,
     surge_front_errors,
     tau,
@@ -64,6 +66,8 @@ def test_nrmsd_constant_offset() -> None:
     span = y_exp[200:801].max() - y_exp[200:801].min()
     assert r["range"] == pytest.approx(r["rmsd"] / span)
     assert r["max"] == pytest.approx(r["rmsd"] / np.abs(y_exp[200:801]).max())
+    assert r["bias"] == pytest.approx(c / span, rel=1e-2)  # the deviation is all offset
+    assert r["bias"] == pytest.approx(r["range"], rel=1e-2)
 
 
 def test_nrmsd_exact_linear() -> None:
@@ -73,10 +77,10 @@ def test_nrmsd_exact_linear() -> None:
     t_num = np.array([0.0, 4.0])
     y_num = np.array([1.0, 9.0])
     r = nrmsd(t_num, y_num, t_exp, y_exp, (1.0, 3.0))
-    assert r == {"range": 0.25, "max": 1.0 / 6.0, "rmsd": 1.0, "n": 3}
-    # alternating error +-1 gives RMSD 1 as well
+    assert r == {"range": 0.25, "max": 1.0 / 6.0, "rmsd": 1.0, "n": 3, "bias": 0.25}
+    # alternating error +-1 gives RMSD 1 as well, with the offset of one +1 left over five samples
     r = nrmsd(t_exp, y_exp + np.array([1, -1, 1, -1, 1]), t_exp, y_exp, (0.0, 4.0))
-    assert r["rmsd"] == 1.0 and r["range"] == 1.0 / 8.0
+    assert r["rmsd"] == 1.0 and r["range"] == 1.0 / 8.0 and r["bias"] == pytest.approx(0.2 / 8.0)
 
 
 def test_nrmsd_bad_windows() -> None:
@@ -103,6 +107,41 @@ def test_first_impact_time() -> None:
     assert first_impact_time(t, y, 4.0) == pytest.approx(2.0)
     assert first_impact_time(t, y, -1.0) == 0.0
     assert np.isnan(first_impact_time(t, y, 5.0))
+
+
+def test_p1_score_splits_into_offset_and_what_the_oscillation_leaves() -> None:
+    """A Lobovsky-like Cp of the experiment + offset + fast wiggle: `bias` is the offset, `nrmsd_lowpass` the
+    offset alone (the wiggle averaged out), `nrmsd` both, and sqrt(bias^2 + wiggle^2) of the range."""
+    tau_e, cp_e = load_lobovsky_sensor1()
+    rho, g, h = 997.0, 9.81, 0.3
+    keep = tau_e <= 6.0
+    offset, amp = 0.1, 0.2
+    wiggle = amp * np.sin(2 * np.pi * np.arange(keep.sum()) / 20)  # period 20 samples: 1e-3 tau, far below 0.1
+    cp = cp_e[keep] + offset + wiggle
+    s = score_pressure(tau_e[keep] / np.sqrt(g / h), cp * rho * g * h, rho=rho, g=g, height=h,
+                       reference="lobovsky2014_H300_sensor1.csv", cutoff_period=0.1)
+    span = np.ptp(cp_e[(tau_e >= 3.0) & (tau_e <= 5.0)])
+    assert s["bias"] == pytest.approx(offset / span, rel=1e-3)
+    assert s["nrmsd_lowpass"] == pytest.approx(offset / span, rel=2e-2)  # what the moving average leaves
+    assert s["nrmsd"] == pytest.approx(np.hypot(offset, amp / np.sqrt(2)) / span, rel=1e-2)
+    # a series that ends inside the window's last half cutoff has no low-pass score, but keeps the others
+    short = tau_e <= 5.02
+    s2 = score_pressure(tau_e[short] / np.sqrt(g / h), (cp_e[short] + offset) * rho * g * h, rho=rho, g=g,
+                        height=h, reference="lobovsky2014_H300_sensor1.csv", cutoff_period=0.1)
+    assert np.isnan(s2["nrmsd_lowpass"]) and np.isfinite(s2["nrmsd"])
+
+
+def test_moving_average_keeps_slow_signals_and_drops_the_ends() -> None:
+    dt = 1e-3
+    t = np.arange(0.0, 2.0 + dt / 2, dt)
+    tl, low = moving_average(t, 3.0 + t + 0.5 * np.sin(2 * np.pi * t / (10 * dt)), 0.05)
+    assert tl[0] == pytest.approx(0.025, abs=dt) and tl[-1] == pytest.approx(1.975, abs=dt)
+    # the linear part passes; the 10-step wiggle leaves at most one sample's worth of its 0.5 in the 51-sample mean
+    assert np.max(np.abs(low - (3.0 + tl))) < 0.5 / 50
+    with pytest.raises(ValueError, match="cutoff"):
+        moving_average(t, t, 0.0)
+    with pytest.raises(ValueError, match="covers the whole"):
+        moving_average(t[:20], t[:20], 0.05)
 
 
 def test_oscillation_measure() -> None:
