@@ -1,18 +1,13 @@
 """benchmarks/ab_revision.py swaps a module of a git revision into the step: functions and the methods of classes."""
 
-import importlib.util
-from pathlib import Path
+
+from repo_scripts import load_script
 
 from mpsjax import multires
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def _ab():
-    spec = importlib.util.spec_from_file_location("ab_revision", ROOT / "benchmarks" / "ab_revision.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks", "ab_revision")
 
 
 def test_a_revision_swap_replaces_the_methods_of_the_model_classes_and_restores_them():

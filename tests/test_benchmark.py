@@ -1,18 +1,12 @@
 """benchmarks/run.py: the per-size timing table other tools read (a small size, a few steps)."""
 
-import importlib.util
 import json
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from repo_scripts import load_script
 
 
 def _load(script: str = "run"):
-    """benchmarks/SCRIPT.py as a module (the benchmarks are scripts, not a package)."""
-    spec = importlib.util.spec_from_file_location(f"bench_{script}", ROOT / "benchmarks" / f"{script}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks", script)
 
 
 def test_benchmark_writes_per_size_stage_times_and_the_limit_line(tmp_path):

@@ -2,24 +2,20 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
+from repo_scripts import load_script
 
 from mpsjax.io import ResultWriter
 from mpsjax.metrics import load_lobovsky_sensor1
 
-ROOT = Path(__file__).resolve().parents[1]
 RHO, G, H = 997.0, 9.81, 0.3
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("ensemble_p1", ROOT / "experiments" / "ensemble_p1.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("experiments", "ensemble_p1")
 
 
 def _result(path: Path, cp_offset: float, status: str = "completed", end_tau: float = 6.0) -> str:

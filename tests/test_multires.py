@@ -1,13 +1,13 @@
 """Multiresolution border mapping (issue 5): border PND, triangulation, asymmetric PPE, GMRES, config errors."""
 
 import dataclasses
-import importlib.util
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from repo_scripts import load_script
 
 from mpsjax import ppe
 from mpsjax.config import ConfigError, load_config
@@ -21,10 +21,7 @@ L0 = 0.01
 
 
 def _load(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("experiments", name)
 
 
 def _block(perturb=0.0, seed=0, length=0.4, height=0.3, border=0.2):

@@ -2,24 +2,20 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from repo_scripts import load_script
 
 from mpsjax.io import KIND_FLUID, KIND_WALL, ResultWriter
 
-ROOT = Path(__file__).resolve().parents[1]
 G, H, L0 = 9.81, 0.3, 0.005
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("wall_water", ROOT / "experiments" / "wall_water.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("experiments", "wall_water")
 
 
 def _result(path: Path, snapshots: list[tuple[float, np.ndarray, np.ndarray, np.ndarray | None]],
