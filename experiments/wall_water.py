@@ -8,7 +8,8 @@ volume, spacing^2 per unit depth (a multiresolution coarse particle counts (2 l0
 the mean over the window of the volume per metre of tank in each bin, and the depth of the last `--strip` metres
 before the wall at `--wall`. Depth / H is the hydrostatic Cp that water would give at the floor. Runs that
 stopped before the window ends are left out. Writes DIR/wall_water.json (per run and per group) and
-DIR/wall_water.png (the profile of each group, every run).
+DIR/wall_water.png (the profile of each group, every run). With `--series`, each run and group also keeps the
+profile of every snapshot in the window (`series_tau`, `volume_per_metre_series`), to see when two models part.
 """
 
 from __future__ import annotations
@@ -50,7 +51,9 @@ def run_profile(path: str, edges: np.ndarray, window: tuple[float, float], wall:
         per_bin.append(counts / np.diff(edges))
         depth.append(float(np.sum(vol[(x > wall - strip) & (x <= wall)])) / strip)
     out.update(volume_per_metre=np.mean(per_bin, axis=0).tolist(), wall_depth_m=float(np.mean(depth)),
-               wall_depth_over_h=float(np.mean(depth)) / h)
+               wall_depth_over_h=float(np.mean(depth)) / h,
+               series_tau=[float(t) for t in taus if window[0] <= t <= window[1]],
+               volume_per_metre_series=np.asarray(per_bin).tolist())
     return out
 
 
@@ -61,6 +64,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--wall", type=float, default=1.61, help="x of the impact wall (m)")
     ap.add_argument("--strip", type=float, default=0.05, help="width of the strip at the wall (m)")
     ap.add_argument("--edges", default="0,0.4,0.8,1.0,1.2,1.3,1.4,1.5,1.56,1.61", help="x bins (m)")
+    ap.add_argument("--series", action="store_true", help="keep every snapshot's profile in the JSON")
     ap.add_argument("groups", nargs="+", help="GROUP=RESULT.h5[,RESULT.h5...]")
     args = ap.parse_args(argv)
     window = tuple(_floats(args.window, "window"))
@@ -82,12 +86,20 @@ def main(argv: list[str] | None = None) -> dict:
         if done:
             group.update(wall_depth_m_mean=float(np.mean([r["wall_depth_m"] for r in done])),
                          volume_per_metre_mean=np.mean([r["volume_per_metre"] for r in done], axis=0).tolist())
+            if args.series and all(r["series_tau"] == done[0]["series_tau"] for r in done):
+                group.update(series_tau=done[0]["series_tau"],
+                             volume_per_metre_series=np.mean([r["volume_per_metre_series"] for r in done],
+                                                             axis=0).tolist())
+        if not args.series:
+            for r in runs:
+                r.pop("series_tau", None)
+                r.pop("volume_per_metre_series", None)
         out["groups"][name] = group
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "wall_water.json").write_text(json.dumps(out, indent=2))
     plot(out, args.out / "wall_water.png")
-    json.dump({g: {k: v for k, v in d.items() if k != "runs"} for g, d in out["groups"].items()}, sys.stdout,
-              indent=2)
+    json.dump({g: {k: v for k, v in d.items() if k not in ("runs", "volume_per_metre_series")}
+               for g, d in out["groups"].items()}, sys.stdout, indent=2)
     print()
     return out
 

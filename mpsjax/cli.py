@@ -142,7 +142,8 @@ def _cmd_sweep(args) -> int:
     print(f"mpsjax: done in {time.perf_counter() - t0:.1f} s ({res.mode}{form}, {res.devices} device(s))")
     for m in res.members:
         sc = m.scores
-        print(f"  {key}={m.value}: {m.status}, NRMSD {sc.get('nrmsd', float('nan')):.3f}, "
+        print(f"  {key}={m.value}: {m.status}, NRMSD {sc.get('nrmsd', float('nan')):.3f} "
+              f"(bias {sc.get('bias', float('nan')):+.3f}, low-pass {sc.get('nrmsd_lowpass', float('nan')):.3f}), "
               f"peak Cp {sc.get('peak_cp', float('nan')):.2f} at tau {sc.get('peak_tau', float('nan')):.2f}, "
               f"oscillation {sc.get('oscillation', float('nan')):.4f}" + (f" -- {m.message}" if m.message else ""))
     print(f"mpsjax: wrote {res.summary}")

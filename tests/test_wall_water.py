@@ -61,6 +61,12 @@ def test_wall_strip_depth_and_profile_count_each_particle_at_its_own_spacing(tmp
     assert out["groups"]["single"]["wall_depth_m_mean"] == pytest.approx(0.30, rel=1e-9)
     saved = json.loads((tmp_path / "out" / "wall_water.json").read_text())
     assert saved["groups"]["multi"]["runs"][0]["snapshots"] == 2
+    assert "volume_per_metre_series" not in saved["groups"]["multi"]["runs"][0]
+    # --series keeps each snapshot's profile, in time order, for the run and the group's mean
+    series = _script().main(["--out", str(tmp_path / "s"), "--edges", "0,0.4,1.56,1.61", "--series", f"multi={run}"])
+    g = series["groups"]["multi"]
+    assert g["series_tau"] == pytest.approx([3.5, 4.5])
+    assert np.allclose(g["volume_per_metre_series"], [[0.10, 0.0, 0.30], [0.10, 0.0, 0.20]])
     assert (tmp_path / "out" / "wall_water.png").stat().st_size > 0
 
 
