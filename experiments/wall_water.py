@@ -9,7 +9,9 @@ the mean over the window of the volume per metre of tank in each bin, and the de
 before the wall at `--wall`. Depth / H is the hydrostatic Cp that water would give at the floor. Runs that
 stopped before the window ends are left out. Writes DIR/wall_water.json (per run and per group) and
 DIR/wall_water.png (the profile of each group, every run). With `--series`, each run and group also keeps the
-profile of every snapshot in the window (`series_tau`, `volume_per_metre_series`), to see when two models part.
+profile of every snapshot in the window (`series_tau`, `volume_per_metre_series`), to see when two models part,
+and the run-up at the wall (`runup_series`: the 99th percentile of the fluid's height in the wall strip, 0 where
+the strip is dry).
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ def run_profile(path: str, edges: np.ndarray, window: tuple[float, float], wall:
     out = {"result": path, "status": res.status, "snapshots": len(pick)}
     if res.status != "completed" or not pick:
         return out
-    per_bin, depth = [], []
+    per_bin, depth, runup = [], [], []
     for name in pick:
         s = read_snapshot(path, name)
         fluid = s["kind"] == KIND_FLUID
@@ -49,11 +51,13 @@ def run_profile(path: str, edges: np.ndarray, window: tuple[float, float], wall:
         vol = (s["spacing"][fluid] if "spacing" in s else np.full(x.shape, l0)) ** 2
         counts, _ = np.histogram(x, edges, weights=vol)
         per_bin.append(counts / np.diff(edges))
-        depth.append(float(np.sum(vol[(x > wall - strip) & (x <= wall)])) / strip)
+        at_wall = (x > wall - strip) & (x <= wall)
+        depth.append(float(np.sum(vol[at_wall])) / strip)
+        runup.append(float(np.percentile(s["position"][fluid, 1][at_wall], 99)) if at_wall.any() else 0.0)
     out.update(volume_per_metre=np.mean(per_bin, axis=0).tolist(), wall_depth_m=float(np.mean(depth)),
                wall_depth_over_h=float(np.mean(depth)) / h,
                series_tau=[float(t) for t in taus if window[0] <= t <= window[1]],
-               volume_per_metre_series=np.asarray(per_bin).tolist())
+               volume_per_metre_series=np.asarray(per_bin).tolist(), runup_series=runup)
     return out
 
 
@@ -89,16 +93,18 @@ def main(argv: list[str] | None = None) -> dict:
             if args.series and all(r["series_tau"] == done[0]["series_tau"] for r in done):
                 group.update(series_tau=done[0]["series_tau"],
                              volume_per_metre_series=np.mean([r["volume_per_metre_series"] for r in done],
-                                                             axis=0).tolist())
+                                                             axis=0).tolist(),
+                             runup_series=np.mean([r["runup_series"] for r in done], axis=0).tolist())
         if not args.series:
             for r in runs:
                 r.pop("series_tau", None)
                 r.pop("volume_per_metre_series", None)
+                r.pop("runup_series", None)
         out["groups"][name] = group
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "wall_water.json").write_text(json.dumps(out, indent=2))
     plot(out, args.out / "wall_water.png")
-    json.dump({g: {k: v for k, v in d.items() if k not in ("runs", "volume_per_metre_series")}
+    json.dump({g: {k: v for k, v in d.items() if k not in ("runs", "volume_per_metre_series", "runup_series")}
                for g, d in out["groups"].items()}, sys.stdout, indent=2)
     print()
     return out

@@ -67,6 +67,8 @@ def test_wall_strip_depth_and_profile_count_each_particle_at_its_own_spacing(tmp
     g = series["groups"]["multi"]
     assert g["series_tau"] == pytest.approx([3.5, 4.5])
     assert np.allclose(g["volume_per_metre_series"], [[0.10, 0.0, 0.30], [0.10, 0.0, 0.20]])
+    top_a, top_b = fine_a[:, 1].max(), fine_b[:, 1].max()  # the run-up: near the top row of each column
+    assert top_a - L0 < g["runup_series"][0] <= top_a and top_b - L0 < g["runup_series"][1] <= top_b
     assert (tmp_path / "out" / "wall_water.png").stat().st_size > 0
 
 
