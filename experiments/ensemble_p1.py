@@ -25,9 +25,7 @@ from mpsjax.io import read_result
 from mpsjax.metrics import load_lobovsky_sensor1, moving_average, pressure_coefficient, tau
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from score_result import score  # noqa: E402  (the one P1 score of a run: window, filter, reference)
-
-CUTOFF_TAU = 0.1  # the moving average of score_result's low-pass NRMSD and oscillation measure
+from score_result import CUTOFF_TAU, score  # noqa: E402  (the one P1 score of a run: window, filter, reference)
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -13,13 +13,15 @@ import numpy as np
 from mpsjax.io import read_result
 from mpsjax.metrics import LOBOVSKY_SENSOR1, first_impact_time, load_lobovsky_sensor1, score_pressure
 
+CUTOFF_TAU = 0.1  # the moving average of the oscillation measure and of the low-pass NRMSD, in tau
+
 
 def score(path: str, probe: str = "P1") -> dict:
     res = read_result(path)
     a = res.attrs
     t, p = res.probes[probe]
     s = score_pressure(t, p, rho=a["rho"], g=a["g"], height=a["reference_height"], reference=LOBOVSKY_SENSOR1,
-                       window=(3.0, 5.0), cutoff_period=0.1)
+                       window=(3.0, 5.0), cutoff_period=CUTOFF_TAU)
     tau_e, cp_e = load_lobovsky_sensor1()
     d = res.diagnostics
     return {"result": path, "status": res.status, "n_particles": int(a.get("n_particles", -1)),

@@ -39,7 +39,8 @@ def run_profile(path: str, edges: np.ndarray, window: tuple[float, float], wall:
     g, h = float(res.attrs["g"]), float(res.attrs["reference_height"])
     l0 = float(res.attrs["particle_spacing"])
     taus = res.snapshot_times * np.sqrt(g / h)
-    pick = [n for n, t in zip(res.snapshot_names, taus, strict=True) if window[0] <= t <= window[1]]
+    keep = [(n, float(t)) for n, t in zip(res.snapshot_names, taus, strict=True) if window[0] <= t <= window[1]]
+    pick = [n for n, _ in keep]
     out = {"result": path, "status": res.status, "snapshots": len(pick)}
     if res.status != "completed" or not pick:
         return out
@@ -56,7 +57,7 @@ def run_profile(path: str, edges: np.ndarray, window: tuple[float, float], wall:
         runup.append(float(np.percentile(s["position"][fluid, 1][at_wall], 99)) if at_wall.any() else 0.0)
     out.update(volume_per_metre=np.mean(per_bin, axis=0).tolist(), wall_depth_m=float(np.mean(depth)),
                wall_depth_over_h=float(np.mean(depth)) / h,
-               series_tau=[float(t) for t in taus if window[0] <= t <= window[1]],
+               series_tau=[t for _, t in keep],
                volume_per_metre_series=np.asarray(per_bin).tolist(), runup_series=runup)
     return out
 
