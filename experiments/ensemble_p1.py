@@ -97,9 +97,11 @@ def plot(series: dict, out: dict, path: Path) -> None:
                      if done else name)
         for k, (t, cp) in enumerate(runs):
             ax.plot(t, cp, color=colour, lw=0.6, alpha=0.7, label=label if k == 0 else None)
-            if len(t) > 2 * CUTOFF_TAU / max(float(np.median(np.diff(t))), 1e-12):
+            try:
                 tl, low = moving_average(t, cp, CUTOFF_TAU)
-                lo.plot(tl, low, color=colour, lw=1.0, alpha=0.8, label=low_label if k == 0 else None)
+            except ValueError:  # a run that stopped within one cutoff of its start has no average to draw
+                continue
+            lo.plot(tl, low, color=colour, lw=1.0, alpha=0.8, label=low_label if k == 0 else None)
     ax.set_xlim(0, 8)
     ax.set_title("P1, every run")
     lo.set_xlim(2.5, 6.0)
