@@ -30,7 +30,7 @@ from mpsjax import multires  # noqa: E402
 from mpsjax.config import load_config  # noqa: E402
 from mpsjax.geometry import FLUID  # noqa: E402
 from mpsjax.model import build_model  # noqa: E402
-from mpsjax.simulate import allocate_neighbors, run_growing  # noqa: E402
+from mpsjax.simulate import ChunkRunner, allocate_neighbors  # noqa: E402
 from mpsjax.step import make_step, row_constants  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,22 +51,24 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit("--config: needs a pressure probe (the first one is watched)")
     model, state, params = build_model(cfg)
     nbrs = allocate_neighbors(model, state)
-    step = jax.jit(make_step(model))
-    rows = row_constants(model)
-    n0, nf = model.c_pnd.n0, model.search.n_fine
-    fluid = np.asarray(model.kind) == FLUID
+    n0 = model.c_pnd.n0
     scale = cfg.fluid.density * cfg.fluid.gravity * cfg.reference_height
     margin, depth = 2 * 2 * cfg.particle_spacing, 0.1 * cfg.reference_height
 
-    @jax.jit
-    def weights(position, table):
-        return model.search.pairs(position, table).weight(rows.re_pnd)
+    def views(mdl):  # fine slots, fluid slots and the PND weights of a model (a new one when its slots grew)
+        re_pnd = row_constants(mdl).re_pnd
+        return (mdl.search.n_fine, np.asarray(mdl.kind) == FLUID,
+                jax.jit(lambda position, table: mdl.search.pairs(position, table).weight(re_pnd)))
 
-    events, last, reallocations = [], None, 0
+    nf, fluid, weights = views(model)
+    # an overflowed map is re-allocated and the step re-run, and the spare slots grow, as `mpsjax run` does
+    runner = ChunkRunner(model, make=lambda mdl, _: make_step(mdl))
+    events, last = [], None
     for _ in range(int(round(cfg.time.end / cfg.time.dt))):
-        # an overflowed map is re-allocated and the step re-run, as `mpsjax run` does per chunk
-        old, (state, nbrs, d), grown = run_growing(step, model, state, nbrs, params)
-        reallocations += grown
+        old, (state, nbrs, d) = runner(state, nbrs, params, 1)
+        if runner.model is not model:
+            model = runner.model
+            nf, fluid, weights = views(model)
         probe = float(d.probes[0]) / scale
         jumped = last is not None and abs(probe - last) > args.jump
         last = probe
@@ -110,7 +112,7 @@ def main(argv: list[str] | None = None) -> dict:
               f"spacings out of the box, {lg['fictitious_neighbours']} fictitious neighbours, n/n0 {lg['pnd']:.3f}, "
               f"P {lg['pressure']:.0f} Pa)", flush=True)
     result = {"config": args.config, "set": args.set, "end": args.end, "jump": args.jump,
-              "reallocations": reallocations, "events": events}
+              "reallocations": runner.reallocations, "slot_growths": runner.growths, "events": events}
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "multires_events.json").write_text(json.dumps(result, indent=2))

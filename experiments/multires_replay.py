@@ -30,7 +30,7 @@ from mpsjax import multires  # noqa: E402
 from mpsjax.config import load_config  # noqa: E402
 from mpsjax.geometry import FLUID  # noqa: E402
 from mpsjax.model import build_model  # noqa: E402
-from mpsjax.simulate import _plan, _to_numpy, allocate_neighbors, make_chunk, run_growing  # noqa: E402
+from mpsjax.simulate import ChunkRunner, _plan, _to_numpy, allocate_neighbors  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,14 +55,13 @@ def main(argv: list[str] | None = None) -> dict:
     model, state, params = build_model(cfg)
     nbrs = allocate_neighbors(model, state)
     nf, kind = model.search.n_fine, np.asarray(model.kind)
-    chunks: dict = {}
+    runner = ChunkRunner(model)  # re-runs on overflow and grows the spare slots, as `mpsjax run` does
     done = 0
 
     def advance(n):
-        nonlocal state, nbrs, done
-        if n not in chunks:
-            chunks[n] = jax.jit(make_chunk(model, n))
-        _, (state, nbrs, diags), _ = run_growing(chunks[n], model, state, nbrs, params, where=f"step {done}")
+        nonlocal state, nbrs, done, nf, kind
+        _, (state, nbrs, diags) = runner(state, nbrs, params, n, where=f"step {done}")
+        nf, kind = runner.model.search.n_fine, np.asarray(runner.model.kind)  # the slots may have grown
         d = _to_numpy(diags, done)
         done += n
         return d
@@ -77,6 +76,8 @@ def main(argv: list[str] | None = None) -> dict:
         x_before, v_before, p_before = (np.asarray(a) for a in (state.position, state.velocity, state.pressure))
         d = advance(1)
         x, act, p = np.asarray(state.position), np.asarray(state.active), np.asarray(state.pressure)
+        if len(was) != len(act):  # the spare slots grew at this step: its merges are not told apart
+            was = act.copy()
         coarse = np.nonzero((np.arange(len(x)) >= nf) & act & (kind == FLUID))[0]
         dist, near = cKDTree(x[coarse]).query(x[coarse], k=2)
         j = int(np.argmin(dist[:, 1]))

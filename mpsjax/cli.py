@@ -75,6 +75,11 @@ def _cmd_run(args) -> int:
     print(f"mpsjax: done in {time.perf_counter() - t0:.1f} s ({res.model.n_particles} particles, "
           f"{len(d['time'])} steps, mean PPE iterations {d['ppe_iterations'].mean():.1f}, "
           f"max residual {d['ppe_residual'].max():.1e}, neighbour re-allocations {res.reallocations})")
+    if res.slot_growths:
+        f, c = res.model.spare
+        print(f"mpsjax: the spare slots for particles crossing the resolution border ran out and grew "
+              f"{res.slot_growths} time(s), each a re-run of a chunk with a recompile; at the end {f} fine and {c} "
+              f"coarse (multires.spare sets where they start)")
     removed = int(d["removed"].sum())
     if removed:
         print(f"mpsjax: removed {removed} fluid particle(s) thrown out of the top of the domain "

@@ -148,7 +148,9 @@ class MultiresConfig:
     fine_region: list = _spec([], doc="fine box [x0, y0, x1, y1], m; .inf / -.inf for a half-plane; finite "
                                       "edges on multiples of 2 particle_spacing")
     spare: float = _spec(0.25, lo=0.0, hi=4.0, doc="spare fluid slots per resolution for particles crossing the "
-                                                    "border, as a fraction of all fluid expressed in it")
+                                                    "border at the start, as a fraction of all fluid expressed in "
+                                                    "it; a side that runs out gets 1.5x as many (the chunk re-runs, "
+                                                    "one recompile), and every slot costs like a particle")
     max_conversions: int = _spec(64, lo=1, hi=100000, doc="resolution changes of each kind per step at most "
                                                            "(the rest wait a step)")
     split: str = _spec("clear", choices=("clear", "lattice"),

@@ -389,6 +389,11 @@ class ResultWriter:
         tmp.write_text("\n".join(lines))
         os.replace(tmp, self.xdmf_path)
 
+    def update_attrs(self, **attrs: Any) -> None:
+        """Replace root attributes that changed during the run (a grown model's particle slots)."""
+        for key, value in attrs.items():
+            self.file.attrs[key] = _attr_value(key, value)
+
     # ------------------------------------------------------------------ status / lifetime
     def set_status(self, status: str, message: str = "") -> None:
         """Set root attributes 'status' (running, completed or failed) and 'message'; flushed at once."""

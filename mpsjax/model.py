@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial, reduce
@@ -13,7 +14,7 @@ import numpy as np
 from mpsjax.config import PARAM_KEYS, Config
 from mpsjax.geometry import FLUID, build_multires_tank, build_tank
 from mpsjax.kernel import LatticeConstants, lattice_constants
-from mpsjax.multigrid import Hierarchy, MultigridLayout, make_layout, placeholder
+from mpsjax.multigrid import Hierarchy, MultigridLayout, make_layout, placeholder, with_slots
 from mpsjax.multires import BorderMapping
 from mpsjax.neighbors import NeighborSearch
 from mpsjax.probes import Probes, build_probes
@@ -70,6 +71,7 @@ class Model:
     multigrid: MultigridLayout | None = None  # grid hierarchy of the multigrid preconditioner
     scale: np.ndarray | None = None  # (N,) particle spacing / l0 (1 fine, 2 coarse) of a multiresolution model
     park: np.ndarray | None = None  # where inactive (spare) slots wait, outside the tank
+    spare: tuple[int, int] = (0, 0)  # spare (fine, coarse) fluid slots it was built with (multiresolution)
 
     @property
     def multires(self) -> bool:
@@ -92,8 +94,9 @@ def make_params(cfg: Config, dtype=jnp.float64, **overrides) -> Params:
     return Params(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
 
 
-def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
-    """Resolve a validated config into the static model, the initial state and the parameters."""
+def build_model(cfg: Config, spare: tuple[int, int] | None = None) -> tuple[Model, ParticleState, Params]:
+    """Resolve a validated config into the static model, the initial state and the parameters; `spare` gives a
+    multiresolution model that many spare (fine, coarse) slots instead of `multires.spare`'s (`grow_slots`)."""
     dtype = jnp.float64 if cfg.precision == "float64" else jnp.float32
     l0 = cfg.particle_spacing
     mr = cfg.multires
@@ -102,8 +105,7 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
         position, kind, n_fine = build_multires_tank(cfg, lo, hi)
         n_ff = int(np.sum(kind[:n_fine] == FLUID))
         n_cf = int(np.sum(kind[n_fine:] == FLUID))
-        spare_f = int(np.ceil(mr.spare * (n_ff + 4 * n_cf)))
-        spare_c = int(np.ceil(mr.spare * (n_cf + n_ff / 4)))
+        spare_f, spare_c = spare if spare is not None else initial_spare(mr.spare, n_ff, n_cf)
     else:
         position, kind = build_tank(cfg)
     dim = position.shape[1]
@@ -150,7 +152,8 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
                   source=make_source(cfg.pressure.source, cfg.pressure.pnd, cfg.pressure.compressibility_time),
                   is_surface=is_surface, search=search,
                   probes=build_probes(cfg, position, kind, None if scale is None else scale * l0),
-                  lower=lower, upper=upper, multigrid=mg, scale=scale, park=park)
+                  lower=lower, upper=upper, multigrid=mg, scale=scale, park=park,
+                  spare=(spare_f, spare_c) if mr.enabled else (0, 0))
     n = len(kind)
     if cfg.tank.on_escape == "remove":  # removed particles become inactive slots
         active = np.ones(n, bool)
@@ -160,6 +163,65 @@ def build_model(cfg: Config) -> tuple[Model, ParticleState, Params]:
                           active=None if active is None else jnp.asarray(active),
                           preconditioner=placeholder(mg, n, dtype) if kept else None)
     return model, state, make_params(cfg, dtype)
+
+
+def initial_spare(fraction: float, n_fine_fluid: int, n_coarse_fluid: int) -> tuple[int, int]:
+    """Spare (fine, coarse) slots: `fraction` of all the fluid, expressed in each resolution (4 fine = 1 coarse)."""
+    return (int(np.ceil(fraction * (n_fine_fluid + 4 * n_coarse_fluid))),
+            int(np.ceil(fraction * (n_coarse_fluid + n_fine_fluid / 4))))
+
+
+SLOT_GROWTH = 1.5  # a side that ran out of spare slots gets this many times its spare slots
+
+
+@dataclass(frozen=True)
+class SlotInsertion:
+    """New spare slots of a grown multiresolution model: `fine` of them before old slot `at_fine` (the end of the
+    fine block), `coarse` after the last old slot `at_end`; every other slot keeps its order."""
+
+    at_fine: int
+    fine: int
+    at_end: int
+    coarse: int
+
+    def index(self, i: jnp.ndarray) -> jnp.ndarray:
+        """Old index -> new one; indices past the slots (fictitious sites, padding) move by all the new slots."""
+        return i + jnp.where(i >= self.at_fine, self.fine, 0) + jnp.where(i >= self.at_end, self.coarse, 0)
+
+    def insert(self, x: jnp.ndarray, fill, axis: int = 0) -> jnp.ndarray:
+        """`x` with the new slots, set to `fill`, along its slot axis."""
+        def block(k):
+            shape = list(x.shape)
+            shape[axis] = k
+            return jnp.broadcast_to(jnp.asarray(fill, x.dtype), shape)
+
+        head, tail = jnp.split(x, [self.at_fine], axis=axis)
+        return jnp.concatenate([head, block(self.fine), tail, block(self.coarse)], axis=axis)
+
+
+def grow_slots(model: Model, state: ParticleState, short: int, batch_axes: int = 0
+               ) -> tuple[Model, ParticleState, SlotInsertion]:
+    """A multiresolution model with more spare slots where conversions ran out (`short`: 1 fine, 2 coarse, 3 both;
+    `multires.convert`), SLOT_GROWTH times as many on that side, and `state` moved into it (the new slots parked,
+    inactive). The particles in use keep their order, so a chunk re-run from `state` continues the same flow;
+    `multires.grow_table` moves a border map along. `batch_axes`: leading member axes of a batched state."""
+    if not model.multires:
+        raise ValueError("grow_slots: only a multiresolution model has spare slots")
+    old_f, old_c = model.spare
+    add_f = max(64, int(np.ceil((SLOT_GROWTH - 1) * old_f))) if short & 1 else 0
+    add_c = max(16, int(np.ceil((SLOT_GROWTH - 1) * old_c))) if short & 2 else 0
+    new, _, _ = build_model(model.cfg, spare=(old_f + add_f, old_c + add_c))
+    ins = SlotInsertion(at_fine=model.search.n_fine, fine=add_f, at_end=model.n_particles, coarse=add_c)
+    park = jnp.asarray(model.park, state.position.dtype)
+    a = batch_axes
+    hier = state.preconditioner
+    if hier is not None:
+        hier = with_slots(model.multigrid, hier, lambda x, fill: ins.insert(x, fill, a))
+    grown = dataclasses.replace(state, position=ins.insert(state.position, park, a),
+                                velocity=ins.insert(state.velocity, 0.0, a),
+                                pressure=ins.insert(state.pressure, 0.0, a),
+                                active=ins.insert(state.active, False, a), preconditioner=hier)
+    return new, grown, ins
 
 
 def _pnd_count(n, count, *, n0, beta, count0, beta_count):

@@ -18,6 +18,7 @@ of a new product K (x + P e): one fine-level product fewer per cycle.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from collections.abc import Callable
@@ -148,6 +149,13 @@ def placeholder(layout: MultigridLayout, n: int, dtype) -> Hierarchy:
                      anchor=jnp.asarray(np.full(n, _UNKNOWN_NOT, np.int32)), stencils=stencils,
                      coarse_inverse=jnp.asarray(np.zeros((size, size), dtype)),
                      built=jnp.asarray(np.int32(-(2**30))))
+
+
+def with_slots(layout: MultigridLayout, hier: Hierarchy, insert: Callable) -> Hierarchy:
+    """`hier` over more particle slots, the new ones no unknowns at the build (`insert(array, fill)` adds them):
+    what a build over the larger set would have given, so a grown model keeps its hierarchy (`model.grow_slots`)."""
+    return dataclasses.replace(hier, cell=insert(hier.cell, layout.levels[0].size), anchor=insert(hier.anchor,
+                                                                                                  _UNKNOWN_NOT))
 
 
 def refreshed(layout: MultigridLayout, hier: Hierarchy, step: jnp.ndarray, every: int, position: jnp.ndarray,

@@ -61,6 +61,7 @@ STRAY_PRIORITY = 16.0  # a strayed representative's head start, in l_fine^2: mor
 STRAYS = 32  # fine particles out of the box that the band reaches around (the farthest out, `_near_strays`)
 STRAY_ROOM = 4  # room in the band, at allocate, for this many more strays than it finds
 MERGE_CLEAR = 1.0  # a merge waits while a coarse particle is closer than this (l_fine) to its centroid
+SHORT_FINE, SHORT_COARSE = 1, 2  # `Conversion.out_of_slots` bits: splits or merges lacked spare slots
 STICKY_EDGE = 0.15  # an edge of the last map counts this fraction shorter (keeps a diagonal until it is clearly long)
 
 
@@ -559,6 +560,24 @@ def fictitious_fade(d: jnp.ndarray, window: tuple[float, float] | None = None) -
     return s * s * (3.0 - 2.0 * s)
 
 
+def grow_table(table: MappedTable, ins, park: np.ndarray, origin: np.ndarray, batch_axes: int = 0) -> MappedTable:
+    """`table` moved into a model grown by `ins` (`model.SlotInsertion`): indices renumbered, rows of the new slots
+    empty, the new (parked, inactive) slots unselected, so a map re-allocated from it sticks to it (`allocate`)."""
+    a = batch_axes
+    pad_old = table.reference_position.shape[a] + table.fictitious.shape[-1]  # N + F, an empty entry
+
+    def rows(idx):
+        return ins.insert(ins.index(idx), ins.index(jnp.asarray(pad_old)), a)
+
+    ref = jnp.asarray(np.asarray(park) - np.asarray(origin), table.reference_position.dtype)
+    return table.set(idx=rows(table.idx), near=None if table.near is None else rows(table.near),
+                     parents=ins.index(table.parents), border_rows=ins.index(table.border_rows),
+                     simplified=ins.insert(table.simplified, False, a),
+                     reference_position=ins.insert(table.reference_position, ref, a),
+                     reference_active=ins.insert(table.reference_active, False, a),
+                     pnd_offset=ins.insert(table.pnd_offset, 0.0, a))
+
+
 def slot_kinds(j: np.ndarray, n_fine: int, n: int, n_fictitious: int) -> dict[str, np.ndarray]:
     """Masks of neighbour slots `j` by what they point at: fine or coarse real particles, or fictitious sites (the
     padding, j >= n + n_fictitious, in none); splits a row's PND into its parts in the diagnostics."""
@@ -578,7 +597,7 @@ class Conversion:
     active: jnp.ndarray
     merged: jnp.ndarray  # coarse particles made of 4 fine ones
     split: jnp.ndarray  # coarse particles split into 4 fine ones
-    out_of_slots: jnp.ndarray  # bool: a conversion waited for lack of spare slots (raise multires.spare)
+    out_of_slots: jnp.ndarray  # int: SHORT_FINE | SHORT_COARSE where conversions waited for lack of spare slots
 
 
 def convert(mapping: BorderMapping, fluid_slot: np.ndarray, position: jnp.ndarray, velocity: jnp.ndarray,
@@ -610,7 +629,7 @@ def convert(mapping: BorderMapping, fluid_slot: np.ndarray, position: jnp.ndarra
     nt = pnd if pnd is not None else jnp.zeros(n, dtype)
     zero = jnp.zeros((), jnp.int32)
     unchanged = Conversion(position=position, velocity=velocity, pressure=pressure, pnd=nt, active=active,
-                           merged=zero, split=zero, out_of_slots=jnp.asarray(False))
+                           merged=zero, split=zero, out_of_slots=zero)
     # the sort and scatters below only where a merge (four leavers in a block) or a split can happen
     possible = (jnp.sum(leave) >= 4) | jnp.any(enter)
     c = jax.lax.cond(possible, lambda: _merge_split(mapping, fluid, fine, leave, enter, position, velocity,
@@ -678,7 +697,8 @@ def _merge_split(mapping: BorderMapping, fluid, fine, leave, enter, position, ve
     p = p.at[target].set(gp, mode="drop").at[child].set(jnp.repeat(pressure[srcc], 4), mode="drop")
     nt = nt.at[target].set(gn, mode="drop").at[child].set(jnp.repeat(nt[srcc], 4), mode="drop")
     act = act.at[target].set(True, mode="drop").at[child].set(True, mode="drop")
-    short = (jnp.sum(leader) > jnp.sum(free_c)) | (jnp.sum(enter) > jnp.sum(free_f) // 4)
+    short = (jnp.where(jnp.sum(enter) > jnp.sum(free_f) // 4, SHORT_FINE, 0)
+             | jnp.where(jnp.sum(leader) > jnp.sum(free_c), SHORT_COARSE, 0)).astype(jnp.int32)
     return Conversion(position=x, velocity=u, pressure=p, pnd=nt, active=act,
                       merged=jnp.sum(ok_g).astype(jnp.int32), split=jnp.sum(ok_s).astype(jnp.int32),
                       out_of_slots=short)

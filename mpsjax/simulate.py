@@ -12,7 +12,8 @@ import jax
 import numpy as np
 
 from mpsjax.config import Config, to_yaml
-from mpsjax.model import Model, Params, ParticleState, build_model
+from mpsjax.model import Model, Params, ParticleState, build_model, grow_slots
+from mpsjax.multires import grow_table
 from mpsjax.step import StepDiagnostics, make_chunk
 
 
@@ -31,6 +32,7 @@ class RunResult:
     wall_time: float
     reallocations: int
     path: Path | None = None
+    slot_growths: int = 0  # times a multiresolution model got more spare slots (`more_slots`)
 
 
 def _plan(cfg: Config) -> tuple[int, int]:
@@ -55,8 +57,10 @@ def _first_failure(d: dict, model: Model, fail_run: int, max_failed: int) -> tup
                        f"{np.round(model.lower, 4)}..{np.round(model.upper, 4)}; first: particle {i} at "
                        f"{np.round(x, 4)} m"), fail_run
         if d["out_of_slots"][k]:
-            return k, (f"{where}: fluid particles crossed the resolution border but no spare slot was left; raise "
-                       f"multires.spare (now {model.cfg.multires.spare}, allowed 0..4)"), fail_run
+            return k, (f"{where}: fluid particles crossed the resolution border but no spare slot was left after "
+                       f"{MAX_REALLOCATIONS} growths in a row (now {model.spare[0]} fine and {model.spare[1]} "
+                       f"coarse spare slots); raise multires.spare (now {model.cfg.multires.spare}, allowed 0..4)"
+                       ), fail_run
         fail_run = 0 if d["ppe_converged"][k] else fail_run + 1
         if fail_run >= max_failed:
             return k, (f"{where}: PPE did not converge for {fail_run} consecutive steps (last: "
@@ -86,21 +90,20 @@ def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | Non
     params = default_params if params is None else params
     n_total, per_chunk = _plan(cfg)
     nbrs = allocate_neighbors(model, state, extra_capacity)
-    chunks: dict[int, Callable] = {}
     writer, path = open_writer(model, state, out_dir) if out_dir is not None else (None, None)
     all_diags: list[dict] = []
-    realloc = 0
+    runner = ChunkRunner(model)
     fail_run = 0
     done = 0
     t_start = _time.perf_counter()
     try:
         while done < n_total:
             n = min(per_chunk, n_total - done)
-            if n not in chunks:
-                chunks[n] = jax.jit(make_chunk(model, n))
-            nbrs, (new_state, new_nbrs, diags), grown = run_growing(chunks[n], model, state, nbrs, params,
-                                                                    where=f"step {done}")
-            realloc += grown
+            nbrs, (new_state, new_nbrs, diags) = runner(state, nbrs, params, n, where=f"step {done}")
+            if runner.model is not model:  # more spare slots: its conversions ran out
+                model = runner.model
+                if writer is not None:
+                    writer.update_attrs(n_particles=model.n_particles, n_fluid=model.n_fluid)
             d = _to_numpy(diags, done)
             k, msg, fail_run = _first_failure(d, model, fail_run, cfg.pressure.max_failed_steps)
             if k is not None:
@@ -131,7 +134,53 @@ def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | Non
     diag = {k: np.concatenate([d[k] for d in all_diags]) for k in all_diags[0]} if all_diags else {}
     probes_out = {name: diag["probes"][:, i] for i, name in enumerate(model.probes.names)} if diag else {}
     return RunResult(model=model, state=state, diagnostics=diag, probes=probes_out, wall_time=wall,
-                     reallocations=realloc, path=path)
+                     reallocations=runner.reallocations, path=path, slot_growths=runner.growths)
+
+
+class ChunkRunner:
+    """Runs `make(model, n)` (a scan chunk of n steps, jitted once per model and n) from a state, re-running it
+    from that state with a larger neighbour table while a step overflowed (`run_growing`) and, for a
+    multiresolution model, with more spare slots while its conversions ran out (`more_slots`): the one re-run
+    loop of `mpsjax run` and the step-by-step tools. `model` is the (possibly grown) model the outputs belong to."""
+
+    def __init__(self, model: Model, make: Callable[[Model, int], Callable] = make_chunk):
+        self.model, self.make = model, make
+        self.compiled: dict[tuple[int, int], Callable] = {}
+        self.reallocations = self.growths = 0
+
+    def __call__(self, state: ParticleState, nbrs, params: Params, n: int, where: str = "") -> tuple[object, tuple]:
+        """(the table it ran with, the outputs of the chunk from `state`)."""
+        for in_a_row in range(MAX_REALLOCATIONS + 1):
+            key = (self.model.n_particles, n)
+            if key not in self.compiled:
+                self.compiled[key] = jax.jit(self.make(self.model, n))
+            nbrs, out, grown = run_growing(self.compiled[key], self.model, state, nbrs, params, where=where)
+            self.reallocations += grown
+            short = slots_short(self.model, out[2])
+            if not short or in_a_row == MAX_REALLOCATIONS:  # then the out-of-slots step stops the run
+                break
+            self.model, state, nbrs = more_slots(self.model, state, nbrs, short)
+            self.compiled = {k: f for k, f in self.compiled.items() if k[0] == self.model.n_particles}
+            self.growths += 1
+        return nbrs, out
+
+
+def slots_short(model: Model, diags: StepDiagnostics, steps: np.ndarray | None = None) -> int:
+    """Which spare slots a multiresolution chunk ran out of (`multires.SHORT_FINE` | `SHORT_COARSE`), 0 for none;
+    `steps` masks the steps that count (a batched chunk's idle ones do not)."""
+    if not model.multires:
+        return 0
+    short = np.asarray(diags.out_of_slots)
+    if steps is not None:
+        short = np.where(steps, short, 0)
+    return int(np.bitwise_or.reduce(short.ravel().astype(np.int64)))
+
+
+def more_slots(model: Model, state: ParticleState, nbrs, short: int, batch_axes: int = 0):
+    """(model, state, border map) with more spare slots on the side(s) in `short` (`model.grow_slots`), the map
+    renumbered to match, for a re-run of the chunk that ran out: a recompile, instead of stopping the run."""
+    new, grown, ins = grow_slots(model, state, short, batch_axes)
+    return new, grown, grow_table(nbrs, ins, model.park, model.search.origin, batch_axes)
 
 
 MAX_REALLOCATIONS = 10  # growths of one table in a row before a run stops: each adds a quarter of its width

@@ -44,7 +44,7 @@ class StepDiagnostics:
     worst_position: jnp.ndarray  # (d,) its position
     probes: jnp.ndarray  # (n_probes,)
     converted: jnp.ndarray  # particles that changed resolution at this step (multiresolution)
-    out_of_slots: jnp.ndarray  # a crossing particle could not change resolution: no spare slot left
+    out_of_slots: jnp.ndarray  # crossing particles waited for spare slots (`multires.SHORT_FINE` | SHORT_COARSE)
 
 
 @jax.tree_util.register_dataclass
@@ -300,7 +300,7 @@ def make_substages(model: Model) -> Stages:
             finite=jnp.all(jnp.isfinite(position)) & jnp.all(jnp.isfinite(p)),
             overflow=nbrs.did_buffer_overflow != 0, worst=worst, worst_position=position[worst],
             probes=probes.evaluate(position, p, jnp.where(live(state), kind, DUMMY), params.gravity, rho),
-            converted=jnp.asarray(0), out_of_slots=jnp.asarray(False),
+            converted=jnp.asarray(0), out_of_slots=jnp.asarray(0, jnp.int32),
         )
         return new, diag
 

@@ -33,6 +33,7 @@ from mpsjax.config import PARAM_KEYS, Config, ConfigError, load_config, to_yaml
 from mpsjax.metrics import score_pressure
 from mpsjax.model import Model, Params, build_model, make_params
 from mpsjax.simulate import (
+    MAX_REALLOCATIONS,
     SimulationError,
     _append,
     _first_failure,
@@ -40,8 +41,10 @@ from mpsjax.simulate import (
     _snapshot,
     allocate_neighbors,
     grown_capacity,
+    more_slots,
     open_writer,
     run,
+    slots_short,
 )
 from mpsjax.step import make_batched_chunk, make_mapped_chunk
 
@@ -232,6 +235,7 @@ class _Batch:
         self._init = (state, nbrs)
         self.extra = 0
         self.reallocations = 0
+        self.growths = 0  # spare-slot growths of a multiresolution model (each re-runs a chunk)
         self._rebuild = jax.jit(jax.vmap(model.search.rebuild))  # multiresolution: (x, map, active)
 
     def width(self, n_live: int) -> int:
@@ -252,16 +256,26 @@ class _Batch:
         self.nbrs = self.place(_stack([nbrs] * len(slots)))
         self.params = self.place(_stack([self.params_all[m] for m in slots]))
 
-    def run(self, chunk: Callable, n_active: list[int], k_steps: int):
-        """One batched chunk; when any active member's table overflows, every table grows (the shapes stay
-        shared) and the chunk is re-run from its start."""
+    def run(self, chunk_for: Callable, n_active: list[int], k_steps: int):
+        """One batched chunk (`chunk_for(model)` compiles it); when any active member's table overflows, every
+        table grows (the shapes stay shared) and the chunk is re-run from its start, and so it is when a member's
+        conversions ran out of spare slots, with more slots for all (`simulate.more_slots`)."""
         act = self.place(jnp.asarray(n_active))
+        live = np.arange(k_steps)[:, None] < np.asarray(n_active)[None]
+        in_a_row = 0
         while True:
-            out = chunk(self.states, self.nbrs, self.params, act)
-            overflow = (np.asarray(out[2].overflow) & (np.arange(k_steps)[:, None] < np.asarray(n_active)[None]))
-            overflow = overflow.any(axis=0)
-            if not overflow.any():
+            out = chunk_for(self.model)(self.states, self.nbrs, self.params, act)
+            overflow = (np.asarray(out[2].overflow) & live).any(axis=0)
+            short = slots_short(self.model, out[2], live)
+            if not overflow.any() and not (short and in_a_row < MAX_REALLOCATIONS):
                 return out
+            if not overflow.any():
+                self.model, states, nbrs = more_slots(self.model, self.states, self.nbrs, short, batch_axes=1)
+                self.states, self.nbrs = self.place(states), self.place(nbrs)
+                self._rebuild = jax.jit(jax.vmap(self.model.search.rebuild))
+                self.growths += 1
+                in_a_row += 1
+                continue
             width = self.nbrs.idx.shape[-1]
             self.extra = grown_capacity(self.extra, width)
             self.reallocations += 1
@@ -330,14 +344,23 @@ def _run_batched(members: list[SweepMember], key: str, dirs: list, progress: Cal
     total_steps = sum(n_total)
     try:
         make = make_mapped_chunk if vectorize == "map" else make_batched_chunk
+
+        def chunk_for(mdl: Model) -> Callable:  # one compile per batch width and model (its slots may grow)
+            sig = (len(batch.slots), k_steps, mdl.n_particles)
+            if sig not in chunks:
+                chunks[sig] = jax.jit(make(mdl, k_steps))
+            return chunks[sig]
+
         while live:
             if vectorize == "vmap":  # a frozen member costs nothing under `map`: no re-compile
                 batch.shrink(live)
             n_active = _steps_per_slot(batch.slots, live, done, n_total, per, k_steps)
-            sig = (len(batch.slots), k_steps)
-            if sig not in chunks:
-                chunks[sig] = jax.jit(make(model, k_steps))
-            new_states, new_nbrs, diags = batch.run(chunks[sig], n_active, k_steps)
+            new_states, new_nbrs, diags = batch.run(chunk_for, n_active, k_steps)
+            if batch.model is not model:  # more spare slots: a member's conversions ran out
+                model = batch.model
+                for w in writers:
+                    if w is not None:
+                        w.update_attrs(n_particles=model.n_particles, n_fluid=model.n_fluid)
             elapsed = _time.perf_counter() - t_start
             host = jax.device_get(vars(diags))
             snap_states = None
@@ -391,6 +414,7 @@ def _run_batched(members: list[SweepMember], key: str, dirs: list, progress: Cal
                 w.close()
         raise
     for m in range(n_members):
+        members[m].n_particles = batch.model.n_particles  # slots at the end (a multiresolution model may grow)
         if diags_all[m]:
             d = {k: np.concatenate([x[k] for x in diags_all[m]]) for k in diags_all[m][0]}
             members[m].diagnostics = d

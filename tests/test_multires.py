@@ -494,7 +494,7 @@ def test_a_merge_waits_while_its_centroid_lies_on_a_coarse_particle(offset, merg
 
 
 def test_conversion_waits_and_says_so_when_no_spare_slot_is_left():
-    from mpsjax.multires import convert
+    from mpsjax.multires import SHORT_COARSE, convert
 
     nf, nc = 4, 1
     mapping = BorderMapping.create(np.zeros(2) - 0.1, np.ones(2), lo=np.array([-np.inf, -np.inf]),
@@ -504,7 +504,7 @@ def test_conversion_waits_and_says_so_when_no_spare_slot_is_left():
     active = np.ones(5, bool)  # the only coarse slot is taken
     c = convert(mapping, np.ones(5, bool), jnp.asarray(x), jnp.zeros((5, 2)), jnp.zeros(5), None,
                 jnp.asarray(active), np.array([-1.0, -1.0]), 8)
-    assert int(c.merged) == 0 and bool(c.out_of_slots) and np.asarray(c.active).all()
+    assert int(c.merged) == 0 and int(c.out_of_slots) == SHORT_COARSE and np.asarray(c.active).all()
 
 
 def test_a_map_rebuild_enters_the_pnd_source_over_the_blend_time_not_at_once():
