@@ -1,5 +1,7 @@
-# Lobovsky et al. (2014) dam break, H = 300 mm, with two resolutions (issue 5): fine (5 mm) within 0.4 m of the
-# impact wall, where the sensors are, and coarse (10 mm) elsewhere, the water column included.
+# Lobovsky et al. (2014) dam break, H = 300 mm, with two resolutions (issue 5): fine (5 mm) within 0.81 m of the
+# impact wall, where the sensors are and where the surge runs its last 0.8 m, and coarse (10 mm) elsewhere, the
+# water column included. (Fine within 0.4 m, x > 1.21 m, the config before 2026-12-22, fed the wall with the
+# coarse model's surge: README, Issue 5.)
 case: dam_break_lobovsky_multires  # case name (output folder default: out/dam_break_lobovsky_multires)
 particle_spacing: 0.005        # l0 of the fine subdomain, m (coarse: 2 l0)
 precision: float64             # float64 | float32
@@ -37,8 +39,8 @@ shifting:
   limit: 0.05                  # largest shift per step, l0
 multires:
   enabled: true
-  fine_region: [1.21, -.inf, .inf, .inf]   # fine where x > 1.21 m (a half-plane), coarse elsewhere
-  spare: 0.5                   # spare fluid slots per resolution: the fine side starts dry and holds ~3 000 fine particles at 1 s
+  fine_region: [0.8, -.inf, .inf, .inf]    # fine where x > 0.8 m (a half-plane), coarse elsewhere
+  spare: 0.5                   # spare fluid slots per resolution at the start (3 600 fine): the fine side starts dry and holds ~4 200 fine particles at 1 s, so they grow once, at 0.84 s
   max_conversions: 64          # resolution changes of each kind per step at most
   restart: 10                  # GMRES restart length
   gmres: fgmres                # fgmres: right-preconditioned, stops at the step that meets the tolerance | jax: jax.scipy.sparse.linalg.gmres cycles
