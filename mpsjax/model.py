@@ -15,7 +15,7 @@ from mpsjax.config import PARAM_KEYS, Config
 from mpsjax.geometry import FLUID, build_multires_tank, build_tank
 from mpsjax.kernel import LatticeConstants, lattice_constants
 from mpsjax.multigrid import Hierarchy, MultigridLayout, make_layout, placeholder, with_slots
-from mpsjax.multires import BorderMapping
+from mpsjax.multires import SHORT_COARSE, SHORT_FINE, BorderMapping
 from mpsjax.neighbors import NeighborSearch
 from mpsjax.probes import Probes, build_probes
 from mpsjax.sources import SourceTerm, make_source
@@ -208,8 +208,8 @@ def grow_slots(model: Model, state: ParticleState, short: int, batch_axes: int =
     if not model.multires:
         raise ValueError("grow_slots: only a multiresolution model has spare slots")
     old_f, old_c = model.spare
-    add_f = max(64, int(np.ceil((SLOT_GROWTH - 1) * old_f))) if short & 1 else 0
-    add_c = max(16, int(np.ceil((SLOT_GROWTH - 1) * old_c))) if short & 2 else 0
+    add_f = max(64, int(np.ceil((SLOT_GROWTH - 1) * old_f))) if short & SHORT_FINE else 0
+    add_c = max(16, int(np.ceil((SLOT_GROWTH - 1) * old_c))) if short & SHORT_COARSE else 0
     new, _, _ = build_model(model.cfg, spare=(old_f + add_f, old_c + add_c))
     ins = SlotInsertion(at_fine=model.search.n_fine, fine=add_f, at_end=model.n_particles, coarse=add_c)
     park = jnp.asarray(model.park, state.position.dtype)

@@ -152,8 +152,9 @@ def placeholder(layout: MultigridLayout, n: int, dtype) -> Hierarchy:
 
 
 def with_slots(layout: MultigridLayout, hier: Hierarchy, insert: Callable) -> Hierarchy:
-    """`hier` over more particle slots, the new ones no unknowns at the build (`insert(array, fill)` adds them):
-    what a build over the larger set would have given, so a grown model keeps its hierarchy (`model.grow_slots`)."""
+    """`hier` over more particle slots, the new ones no unknowns at the build (`insert(array, fill)` adds them): the
+    same operator as a build over the larger set, so a grown model keeps its hierarchy (`model.grow_slots`; the
+    new slots' anchors hold no cell, which only the single-resolution `Coupling` reads)."""
     return dataclasses.replace(hier, cell=insert(hier.cell, layout.levels[0].size), anchor=insert(hier.anchor,
                                                                                                   _UNKNOWN_NOT))
 

@@ -160,7 +160,7 @@ class ChunkRunner:
             if not short or in_a_row == MAX_REALLOCATIONS:  # then the out-of-slots step stops the run
                 break
             self.model, state, nbrs = more_slots(self.model, state, nbrs, short)
-            self.compiled = {k: f for k, f in self.compiled.items() if k[0] == self.model.n_particles}
+            self.compiled.clear()  # the old model's programs are not called again
             self.growths += 1
         return nbrs, out
 
