@@ -121,7 +121,8 @@ def _cmd_sweep(args) -> int:
         batchable = is_batchable(key, cfgs)
         if args.batched and not batchable:
             raise ConfigError(f"{key}: cannot be batched; only parameters that keep the particle set can")
-        form = resolve_vectorize(args.vectorize, jax.devices())
+        form = resolve_vectorize(args.vectorize, jax.devices(),
+                                 multires=batchable and not args.sequential and cfgs[0].multires.enabled)
     except ConfigError as exc:
         print(f"mpsjax: invalid sweep: {exc}", file=sys.stderr)
         return 2
