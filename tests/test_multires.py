@@ -546,35 +546,6 @@ def test_a_map_rebuild_enters_the_pnd_source_over_the_blend_time_not_at_once():
     np.testing.assert_allclose(np.asarray(t2.pnd_offset)[act], decay * held[act], atol=1e-12)
 
 
-def test_a_small_dam_break_flows_across_the_border_conserving_fluid_volume(tmp_path):
-    import h5py
-
-    from mpsjax.simulate import run
-
-    cfg = load_config(None, [
-        "particle_spacing=0.01", "tank.length=0.4", "tank.height=0.24", "fluid.blocks=[[0.0, 0.0, 0.16, 0.12]]",
-        "reference_height=0.12", "time.dt=5e-4", "time.end=0.35", "time.output_every=0.05", "probes.pressure=[]",
-        "multires.enabled=true", "multires.fine_region=[0.2, -.inf, .inf, .inf]", "multires.spare=1.0"])
-    res = run(cfg, tmp_path)
-    d = res.diagnostics
-    assert d["converted"].sum() >= 40  # coarse particles split as the front enters the fine region
-    assert not d["overflow"].any() and d["ppe_converged"].all()
-    # the fine box is empty at the start: the map's first capacities must still hold the flow across the border
-    # (a re-allocation recompiles the whole step; before the lattice floors this run needed one)
-    assert res.reallocations == 0
-    with h5py.File(res.path) as f:
-        np.testing.assert_array_equal(f["diagnostics/converted"][:], d["converted"])  # the events, step by step
-        vols = []
-        for name in sorted(f["snapshots"]):
-            g = f["snapshots"][name]
-            fluid = g["kind"][:] == 0
-            assert np.all(g["position"][:][:, 1] > -0.1)  # parked spare slots are not written
-            vols.append(np.sum(g["spacing"][:][fluid] ** 2))
-    np.testing.assert_allclose(vols, vols[0], rtol=1e-12)  # 1 coarse = 4 fine, exactly
-    assert np.max(np.asarray(res.state.position)[np.asarray(res.state.active) & (res.model.kind == 0), 0]) > 0.25
-
-
-
 def test_still_water_across_the_border_stays_within_a_few_percent_of_rho_g_h():
     """Issue 5, stage 3, at 2 cm / 4 cm for 2 s: with the border band (eased PND, shifting) the bottom pressure on
     both sides stays near rho g H. Without it (multires.border_pnd=1, shifting off) the same tank is unstable

@@ -70,24 +70,31 @@ def test_a_grown_border_map_is_the_map_of_the_grown_model():
                                   np.sort(np.asarray(fresh.parents)[used], axis=1))
 
 
-@pytest.fixture(scope="module")
-def grown_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("grown")
-    return simulate.run(load_config(None, DAM_BREAK + ["time.end=0.35"]), out)
-
-
-def test_a_run_that_runs_out_of_spare_slots_grows_them_and_goes_on_with_the_flow_it_had(grown_run, monkeypatch):
-    """The small dam break starts with 4 spare fine slots and needs over 100: it grows them and re-runs the chunk
-    instead of stopping, and ends where a model built with the grown slots from the start ends (to rounding)."""
-    res = grown_run
+def test_a_small_dam_break_flows_across_the_border_conserving_fluid_volume_and_grows_its_spare_slots(tmp_path,
+                                                                                                    monkeypatch):
+    """The front enters the fine region and splits; the model starts with 4 spare fine slots and needs over 100: it
+    grows them and re-runs the chunk instead of stopping, and ends where a model built with the grown slots from
+    the start ends (to rounding)."""
+    res = simulate.run(load_config(None, DAM_BREAK + ["time.end=0.35"]), tmp_path)
+    d = res.diagnostics
     start, _, _ = build_model(load_config(None, DAM_BREAK + ["time.end=0.35"]))
     assert res.slot_growths >= 2 and res.model.spare[0] > 4 * start.spare[0]
-    assert res.diagnostics["converted"].sum() >= 40 and not res.diagnostics["out_of_slots"].any()
-    assert res.reallocations == 0 and res.diagnostics["ppe_converged"].all()
+    assert d["converted"].sum() >= 40 and not d["out_of_slots"].any()  # coarse particles split at the front
+    assert not d["overflow"].any() and d["ppe_converged"].all()
+    # the fine box is empty at the start: the map's first capacities must still hold the flow across the border
+    # (a re-allocation recompiles the whole step; before the lattice floors this run needed one)
+    assert res.reallocations == 0
     with h5py.File(res.path) as f:
         assert f.attrs["status"] == "completed" and f.attrs["n_particles"] == res.model.n_particles
-        vols = [np.sum(g["spacing"][:][g["kind"][:] == 0] ** 2) for g in f["snapshots"].values()]
-    np.testing.assert_allclose(vols, vols[0], rtol=1e-12)  # 1 coarse = 4 fine, through every growth
+        np.testing.assert_array_equal(f["diagnostics/converted"][:], d["converted"])  # the events, step by step
+        vols = []
+        for g in f["snapshots"].values():
+            fluid = g["kind"][:] == 0
+            assert np.all(g["position"][:][:, 1] > -0.1)  # parked spare slots are not written
+            vols.append(np.sum(g["spacing"][:][fluid] ** 2))
+    np.testing.assert_allclose(vols, vols[0], rtol=1e-12)  # 1 coarse = 4 fine, exactly, through every growth
+    act = np.asarray(res.state.active)
+    assert np.max(np.asarray(res.state.position)[act & (res.model.kind == 0), 0]) > 0.25
     built = simulate.build_model
 
     def with_grown_slots(cfg, spare=None):
@@ -96,15 +103,14 @@ def test_a_run_that_runs_out_of_spare_slots_grows_them_and_goes_on_with_the_flow
     monkeypatch.setattr(simulate, "build_model", with_grown_slots)
     ref = simulate.run(load_config(None, DAM_BREAK + ["time.end=0.35"]))
     assert ref.slot_growths == 0 and ref.model.n_particles == res.model.n_particles
-    np.testing.assert_array_equal(res.diagnostics["converted"], ref.diagnostics["converted"])
-    act = np.asarray(res.state.active)
+    np.testing.assert_array_equal(d["converted"], ref.diagnostics["converted"])
     np.testing.assert_array_equal(act, np.asarray(ref.state.active))
     np.testing.assert_allclose(np.asarray(res.state.position)[act], np.asarray(ref.state.position)[act],
                                rtol=0, atol=1e-10)
 
 
 def test_a_batched_multires_sweep_grows_its_spare_slots_and_matches_single_runs(tmp_path):
-    over = DAM_BREAK + ["time.end=0.15"]
+    over = DAM_BREAK + ["time.end=0.1"]  # one growth, in the second chunk
     densities = [1000.0, 1000.0 * (1 + 1e-10)]
     res = sweep(load_config(None, over), "fluid.density", densities, out_dir=tmp_path / "sweep")
     assert res.mode == "batched" and [m.status for m in res.members] == ["completed"] * 2
