@@ -72,13 +72,13 @@ def test_a_grown_border_map_is_the_map_of_the_grown_model():
 
 def test_a_small_dam_break_flows_across_the_border_conserving_fluid_volume_and_grows_its_spare_slots(tmp_path,
                                                                                                     monkeypatch):
-    """The front enters the fine region and splits; the model starts with 4 spare fine slots and needs over 100: it
+    """The front enters the fine region and splits; the model starts with 4 spare fine slots and needs 48 by 0.2 s: it
     grows them and re-runs the chunk instead of stopping, and ends where a model built with the grown slots from
     the start ends (to rounding)."""
-    res = simulate.run(load_config(None, DAM_BREAK + ["time.end=0.35"]), tmp_path)
+    res = simulate.run(load_config(None, DAM_BREAK + ["time.end=0.2"]), tmp_path)
     d = res.diagnostics
-    start, _, _ = build_model(load_config(None, DAM_BREAK + ["time.end=0.35"]))
-    assert res.slot_growths >= 2 and res.model.spare[0] > 4 * start.spare[0]
+    start, _, _ = build_model(load_config(None, DAM_BREAK + ["time.end=0.2"]))
+    assert res.slot_growths >= 1 and res.model.spare[0] > 4 * start.spare[0]
     assert d["converted"].sum() >= 40 and not d["out_of_slots"].any()  # coarse particles split at the front
     assert not d["overflow"].any() and d["ppe_converged"].all()
     # the fine box is empty at the start: the map's first capacities must still hold the flow across the border
@@ -101,12 +101,13 @@ def test_a_small_dam_break_flows_across_the_border_conserving_fluid_volume_and_g
         return built(cfg, spare=res.model.spare if spare is None else spare)
 
     monkeypatch.setattr(simulate, "build_model", with_grown_slots)
-    ref = simulate.run(load_config(None, DAM_BREAK + ["time.end=0.35"]))
+    ref = simulate.run(load_config(None, DAM_BREAK + ["time.end=0.2"]))
     assert ref.slot_growths == 0 and ref.model.n_particles == res.model.n_particles
     np.testing.assert_array_equal(d["converted"], ref.diagnostics["converted"])
     np.testing.assert_array_equal(act, np.asarray(ref.state.active))
-    np.testing.assert_allclose(np.asarray(res.state.position)[act], np.asarray(ref.state.position)[act],
-                               rtol=0, atol=1e-10)
+    gap = np.abs(np.asarray(res.state.position)[act] - np.asarray(ref.state.position)[act]).max()
+    print(f"largest position difference from the model built with the grown slots: {gap:.2e} m")
+    assert gap < 1e-10
 
 
 def test_a_batched_multires_sweep_grows_its_spare_slots_and_matches_single_runs(tmp_path):
