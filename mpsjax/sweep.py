@@ -241,7 +241,6 @@ class _Batch:
         self._init = (state, nbrs)
         self.extra = 0
         self.reallocations = 0
-        self.growths = 0  # spare-slot growths of a multiresolution model (each re-runs a chunk)
         self._rebuild = jax.jit(jax.vmap(model.search.rebuild))  # multiresolution: (x, map, active)
 
     def width(self, n_live: int) -> int:
@@ -279,7 +278,6 @@ class _Batch:
                 self.model, states, nbrs = more_slots(self.model, self.states, self.nbrs, short, batch_axes=1)
                 self.states, self.nbrs = self.place(states), self.place(nbrs)
                 self._rebuild = jax.jit(jax.vmap(self.model.search.rebuild))
-                self.growths += 1
                 in_a_row += 1
                 continue
             width = self.nbrs.idx.shape[-1]
