@@ -1,10 +1,11 @@
 """Before/after timing of a change, in one process: the step of the working tree against the same step with one
 module taken from a git revision (--rev, --module), with one function replaced (--before-attr) or with config
-overrides (--after-set), interleaved, from the same flowing state.
+overrides (--after-set) or with a model variant (--before-model), interleaved, from the same flowing state.
 
     python benchmarks/ab_revision.py --rev HEAD --module multigrid --l0 0.005 --warm 0.3 --steps 80 --rounds 4
     python benchmarks/ab_revision.py --after-set multigrid.precision=float32 --l0 0.005
     python benchmarks/ab_revision.py --before-attr neighbors.row_counts=table_build:_cumsum --l0 0.005
+    python benchmarks/ab_revision.py --before-model ab_variants:multigrid_over_the_domain --l0 0.005
 
 The module at REV (`git show REV:mpsjax/MODULE.py`) is loaded under its own name and swapped into every mpsjax
 module that refers to it, or to a function imported from it, while variant "before" is traced, and the methods of
@@ -133,6 +134,9 @@ def main() -> None:
     ap.add_argument("--before-attr", default=None, metavar="MODULE.NAME=SCRIPT:NAME",
                     help="trace 'before' with mpsjax.MODULE.NAME replaced by NAME of benchmarks/SCRIPT.py, e.g. "
                          "neighbors.row_counts=table_build:_cumsum")
+    ap.add_argument("--before-model", default=None, metavar="SCRIPT:NAME",
+                    help="trace 'before' with the model that NAME of benchmarks/SCRIPT.py makes of the working tree's "
+                         "(a model-build change), e.g. ab_variants:multigrid_over_the_domain")
     ap.add_argument("config", nargs="?", default=None, help="case (default: the Lobovsky dam break)")
     ap.add_argument("--l0", type=float, default=0.005)
     ap.add_argument("--warm", type=float, default=0.3, help="simulated seconds before the timing (s)")
@@ -142,9 +146,9 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if (args.rev is None) != (args.module is None) or (args.rev is None and not args.after_set
-                                                        and args.before_attr is None):
-        raise SystemExit("give --rev and --module (a module at a revision), --after-set (a config variant) or "
-                         "--before-attr (a function replaced)")
+                                                        and args.before_attr is None and args.before_model is None):
+        raise SystemExit("give --rev and --module (a module at a revision), --after-set (a config variant), "
+                         "--before-attr (a function replaced) or --before-model (a model variant)")
     cfg = load_config(args.config, [f"particle_spacing={args.l0}", f"time.end={args.warm}", *args.set])
     warm = run(cfg)
     model, state = warm.model, warm.state
@@ -157,6 +161,13 @@ def main() -> None:
         model_after = build_model(cfg_after)[0]
         assert model_after.n_particles == model.n_particles, "--after-set must keep the particle set"
         nbrs_after = allocate_neighbors(model_after, state)  # its own table: a key may change the table's form
+    if args.before_model:
+        script, attr = args.before_model.split(":")
+        spec_ = importlib.util.spec_from_file_location(f"bench_{script}", Path(__file__).parent / f"{script}.py")
+        bench = importlib.util.module_from_spec(spec_)
+        spec_.loader.exec_module(bench)
+        model = getattr(bench, attr)(model)
+        nbrs = allocate_neighbors(model, state)
     states = {"before": state, "after": state}
     revision = None if args.rev is None else load_revision(args.rev, args.module)
     if state.preconditioner is not None:
@@ -193,6 +204,7 @@ def main() -> None:
     res = {"date": date.today().isoformat(), "machine": f"{platform.machine()} {platform.processor()}".strip(),
            "devices": jax.local_device_count(), "cores": os.cpu_count(),
            "rev": args.rev, "module": args.module, "after_set": args.after_set, "before_attr": args.before_attr,
+           "before_model": args.before_model,
            "l0": args.l0,
            "n_particles": model.n_particles, "warm_s": args.warm, "steps": args.steps,
            "ms_per_step": {k: v for k, v in times.items()},

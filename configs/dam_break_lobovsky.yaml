@@ -14,6 +14,7 @@ tank:
   height: 0.6                  # wall height, m (nothing spills over)
   wall_layers: 1               # wall particles (pressure solved)
   dummy_layers: 2              # dummy particles behind them (PND only)
+  headroom: 1.0                # domain above the wall tops, in wall heights (splashes fly there and fall back)
   on_escape: stop              # a droplet thrown out of the top of the domain: stop | remove (and go on)
 time:
   dt: 2.5e-4                   # time step, s (PolyMPS uses the same)

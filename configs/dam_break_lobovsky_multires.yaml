@@ -17,6 +17,7 @@ tank:
   height: 0.6                  # wall height, m (nothing spills over)
   wall_layers: 1               # wall particles (pressure solved)
   dummy_layers: 2              # dummy particles behind them (PND only)
+  headroom: 1.0                # domain above the wall tops, in wall heights (splashes fly there and fall back)
 time:
   dt: 2.5e-4                   # time step, s (PolyMPS uses the same)
   end: 1.0                     # simulated time, s (tau = 5.7)

@@ -56,6 +56,9 @@ class TankConfig:
     height: float = _spec(0.6, lo=0, lo_open=True, doc="wall height, m")
     wall_layers: int = _spec(1, lo=1, hi=4, doc="layers of wall particles (pressure solved)")
     dummy_layers: int = _spec(2, lo=1, hi=6, doc="layers of dummy particles behind them (PND only)")
+    headroom: float = _spec(1.0, lo=0, hi=10.0,
+                            doc="height of the domain above the wall tops, in wall heights: splashes fly there and "
+                                "fall back; a fluid particle above it has left the domain (tank.on_escape)")
     on_escape: str = _spec("stop", choices=("stop", "remove"),
                            doc="a fluid particle thrown out of the top of the domain (above the walls): stop the "
                                "run, or remove it (counted in /diagnostics/removed) and go on; one leaving "

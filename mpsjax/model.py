@@ -119,7 +119,8 @@ def build_model(cfg: Config, spare: tuple[int, int] | None = None) -> tuple[Mode
     else:
         is_surface = partial(_pnd_count, n0=c_pnd.n0, beta=fs.beta, count0=c_lap.count, beta_count=fs.beta_count)
     lower, upper = position.min(axis=0) - 0.5 * l0, position.max(axis=0) + 0.5 * l0
-    upper[1] = max(upper[1], cfg.tank.height) + 0.5 * cfg.tank.height  # room above the walls for splashes
+    wall_top = float(upper[-1])
+    upper[-1] = max(upper[-1], cfg.tank.height) + cfg.tank.headroom * cfg.tank.height  # room for splashes
     scale = park = None
     active = None
     if mr.enabled:  # border map kept while moves < skin/2; the asymmetric PPE is solved by GMRES
@@ -144,7 +145,11 @@ def build_model(cfg: Config, spare: tuple[int, int] | None = None) -> tuple[Mode
     mg = None
     if cfg.pressure.preconditioner == "multigrid":  # multiresolution: coarse rows reach twice as far
         m = cfg.multigrid
-        mg = make_layout(search.origin, search.box, l0, c_lap.re * (2 if mr.enabled else 1), cell=m.cell,
+        # the grid ends at the wall tops: a splash above is aggregated into the top cells (clipped; still a
+        # Galerkin product, so the cycle stays SPD), and the headroom costs the V-cycle no cells
+        grid_box = np.array(search.box, np.float64)
+        grid_box[-1] = min(grid_box[-1], wall_top - float(search.origin[-1]))
+        mg = make_layout(search.origin, grid_box, l0, c_lap.re * (2 if mr.enabled else 1), cell=m.cell,
                          coarsest=m.coarsest, omega=m.omega, sweeps=m.sweeps, symmetric=not mr.enabled,
                          coupled=m.coupled and not mr.enabled,  # the border system has terms off the table
                          overcorrection=m.overcorrection)

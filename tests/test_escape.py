@@ -68,3 +68,36 @@ def test_remove_is_recorded_in_the_result_file(tmp_path):
 def test_remove_with_multiresolution_is_rejected():
     with pytest.raises(ConfigError, match="tank.on_escape"):
         load_config(CASE, ["tank.on_escape=remove", "multires.enabled=true", "multires.fine_region=[0,0,0.08,0.2]"])
+
+
+def _launch_up(headroom: float, chunks: int):
+    """A particle launched at 2.3 m/s from the surface of a 0.1 m deep pool in a 0.2 m tank rises about 0.27 m in
+    0.23 s, above the old domain top (half a wall height over the walls). Returns the model, its height after each
+    chunk of 0.23 s, and the chunks' diagnostics."""
+    model, state, params = build_model(load_config(CASE, [f"tank.headroom={headroom}"]))
+    fluid = np.asarray(model.kind) == 0
+    pos = np.asarray(state.position)
+    top = np.where(fluid & (pos[:, 1] == pos[fluid, 1].max()))[0]
+    i = int(top[np.argmin(np.abs(pos[top, 0] - 0.1))])
+    state = dataclasses.replace(state, velocity=state.velocity.at[i].set(jnp.asarray([0.0, 2.3])))
+    nbrs = model.search.allocate(state.position)
+    chunk = jax.jit(make_chunk(model, 230))
+    heights, diags = [], []
+    for _ in range(chunks):
+        state, nbrs, d = chunk(state, nbrs, params)
+        heights.append(float(state.position[i, 1]))
+        diags.append(d)
+    return model, heights, diags
+
+
+def test_splash_above_the_walls_falls_back_inside_the_headroom():
+    model, (apex, landed), diags = _launch_up(1.0, 2)
+    assert model.upper[1] == pytest.approx(0.4)  # the wall tops plus one wall height
+    assert 0.3 < apex < model.upper[1]  # above the wall tops by more than half a wall height
+    assert sum(int(jnp.sum(d.escaped)) for d in diags) == 0 and bool(jnp.all(diags[1].finite))
+    assert landed < 0.2  # back inside the tank
+
+
+def test_splash_beyond_the_headroom_has_left_the_domain():
+    model, _, (d,) = _launch_up(0.5, 1)
+    assert model.upper[1] < 0.31 and int(jnp.sum(d.escaped)) >= 1

@@ -44,6 +44,28 @@ def test_cycle_is_symmetric_positive_definite(cell, over):
     assert np.linalg.eigvalsh(0.5 * (m + m.T)).min() > 0
 
 
+def test_grid_ends_at_the_wall_tops_and_the_cycle_stays_spd_with_water_above_it():
+    """The model's grid stops at the wall tops (the headroom above costs no cells); a lump of water thrown above
+    them is aggregated into the top cells (clipped), and the cycle is still the SPD Galerkin one."""
+    cfg = load_config(dict(TANK, particle_spacing=0.02))
+    model, state, _ = build_model(cfg)
+    lay = model.multigrid
+    top = float(np.max(np.asarray(state.position)[:, 1])) + 0.5 * model.l0
+    assert model.upper[1] > top + 0.25  # the domain reaches a wall height above the walls
+    grid_top = lay.origin[1] + lay.levels[0].shape[1] * lay.h
+    assert grid_top - lay.h < top <= grid_top
+    fluid = np.asarray(model.kind) == 0
+    lump = fluid & (np.asarray(state.position)[:, 1] > 0.11)  # the upper half of the pool, 0.25 m up
+    pos = state.position + jnp.where(jnp.asarray(lump)[:, None], jnp.asarray([0.0, 0.25]), 0.0)
+    k, _ = poisson_system(model, pos, lambda coef: 1e-4 * coef)
+    above = np.asarray(k.unknown) & (np.asarray(pos)[:, 1] > top + lay.h)
+    assert above.sum() >= 5  # unknowns beyond the grid's top row
+    hier = multigrid.build(lay, pos, k.idx, k.offdiag, k.diag, k.unknown)
+    m = _dense(jax.jit(multigrid.make_preconditioner(lay, hier, k.matvec, k.diag, k.unknown)), k.diag.shape[0])
+    assert np.allclose(m, m.T, atol=1e-10 * np.abs(m).max())
+    assert np.linalg.eigvalsh(0.5 * (m + m.T)).min() > 0
+
+
 def test_first_level_is_the_galerkin_product():
     model, pos, k = _system(dict(TANK, particle_spacing=0.02), perturb=0.2)
     lay = multigrid.make_layout(model.search.origin, model.search.box, model.l0, model.c_lap.re, cell=3.0,
