@@ -27,3 +27,15 @@ def multigrid_over_the_domain(model):
                        omega=m.omega, sweeps=m.sweeps, symmetric=lay.symmetric, coupled=lay.coupled,
                        overcorrection=m.overcorrection)
     return dataclasses.replace(model, multigrid=grid)
+
+
+def two_largest_moves(x, reference, skin):
+    """A rebuild criterion tried on 2026-12-22 and not kept (Performance, change 41): rebuild when the two largest
+    displacements add up to skin or more (exact: two particles farther apart than cutoff + skin come within the
+    cutoff only by moving d_i + d_j > skin between them), not when one reaches skin/2. The fastest particles of a
+    dam break move together, so d_2 is about d_1 and the rebuilds hardly fall."""
+    import jax.numpy as jnp
+
+    d = jnp.sqrt(jnp.sum((x - reference) ** 2, axis=1))
+    first = jnp.argmax(d)
+    return ~((d[first] + jnp.max(d.at[first].set(0.0)) < skin) & jnp.all(jnp.isfinite(d)))

@@ -2,11 +2,13 @@
 
     python benchmarks/rebuild_rate.py [--config FILE] [--l0 0.005] [--end 1.0] [--set KEY=VALUE ...]
     python benchmarks/rebuild_rate.py --config configs/dam_break_lobovsky_multires.yaml
+    python benchmarks/rebuild_rate.py --l0 0.01 --replace neighbors.moved_past_half_skin=ab_variants:two_largest_moves
 
 Runs the case (the default dam break unless `--config`) with the jitted step in scan blocks of 100 steps and
 counts the steps whose table (multiresolution: border map) was rebuilt, reference positions changed, and, in a
 multiresolution model, the steps with a resolution change; prints one line per block and the shares over the
-run.
+run. `--replace MODULE.NAME=SCRIPT:NAME` counts with a function of benchmarks/SCRIPT.py in place of mpsjax's (as
+`benchmarks/ab_revision.py --before-attr`), e.g. another rebuild criterion.
 """
 
 from __future__ import annotations
@@ -20,7 +22,23 @@ def main() -> None:
     ap.add_argument("--l0", type=float, default=None, help="particle spacing, m (default: the case's)")
     ap.add_argument("--end", type=float, default=1.0)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--replace", default=None, metavar="MODULE.NAME=SCRIPT:NAME",
+                    help="count with mpsjax.MODULE.NAME replaced by NAME of benchmarks/SCRIPT.py")
     args = ap.parse_args()
+    if args.replace:
+        import sys
+        from pathlib import Path
+
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from ab_revision import replaced
+
+        with replaced(args.replace):
+            count(args)
+    else:
+        count(args)
+
+
+def count(args) -> None:
     import jax
     import jax.numpy as jnp
 
