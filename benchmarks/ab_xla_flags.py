@@ -43,10 +43,13 @@ def child(args) -> None:
     from mpsjax.step import make_chunk
 
     cfg = _config(args)
-    model, state0, _ = build_model(cfg)
     saved = np.load(args.child)
+    # a multiresolution warm-up whose spare slots grew: the model with the slots the saved state has
+    model, state0, _ = build_model(cfg, spare=tuple(int(k) for k in saved["spare"]) if cfg.multires.enabled else None)
     leaves, treedef = jax.tree_util.tree_flatten(state0)
     loaded = [saved[f"leaf{i}"] for i in range(len(leaves))]
+    if len([k for k in saved.files if k.startswith("leaf")]) != len(leaves):
+        raise SystemExit(f"saved state: {len(saved.files) - 1} leaves, the model's state {len(leaves)}")
     for i, (a, b) in enumerate(zip(leaves, loaded, strict=True)):
         if a.shape != b.shape:
             raise SystemExit(f"saved state leaf {i}: shape {b.shape}, the model's {a.shape}")
@@ -94,7 +97,8 @@ def main() -> None:
     warm = run(_config(args))
     tmp = tempfile.mkdtemp(prefix="ab_xla_flags_")
     path = os.path.join(tmp, "state.npz")
-    np.savez(path, **{f"leaf{i}": np.asarray(x) for i, x in enumerate(jax.tree_util.tree_leaves(warm.state))})
+    np.savez(path, spare=np.asarray(warm.model.spare),
+             **{f"leaf{i}": np.asarray(x) for i, x in enumerate(jax.tree_util.tree_leaves(warm.state))})
     forward = ([] if args.config is None else [args.config]) + [
         f"--l0={args.l0}", f"--warm={args.warm}", f"--steps={args.steps}", f"--repeat={args.repeat}",
         *(f"--set={s}" for s in args.set)]
