@@ -444,9 +444,6 @@ def _validate_multires(cfg: Config) -> None:
         raise ConfigError("shifting.region: 'border' needs multires.enabled: true (single resolution: use 'all')")
     if not m.enabled:
         return
-    if cfg.tank.on_escape != "stop":
-        raise ConfigError("tank.on_escape: only 'stop' with multires.enabled (its spare slots are managed by the "
-                          "resolution changes)")
     if cfg.neighbors.backend not in ("strips", "cells"):
         raise ConfigError(f"neighbors.backend: {cfg.neighbors.backend!r} cannot build the border map of "
                           "multires.enabled; use strips or cells")

@@ -160,7 +160,7 @@ def build_model(cfg: Config, spare: tuple[int, int] | None = None) -> tuple[Mode
                   lower=lower, upper=upper, multigrid=mg, scale=scale, park=park,
                   spare=(spare_f, spare_c) if mr.enabled else (0, 0))
     n = len(kind)
-    if cfg.tank.on_escape == "remove":  # removed particles become inactive slots
+    if cfg.tank.on_escape == "remove" and active is None:  # removed particles become inactive slots
         active = np.ones(n, bool)
     kept = mg is not None and cfg.multigrid.refresh > 1  # else rebuilt inside every step
     state = ParticleState(position=jnp.asarray(position, dtype), velocity=jnp.zeros((n, dim), dtype),

@@ -183,6 +183,9 @@ def make_substages(model: Model) -> Stages:
     probes = model.probes
     remove_escaped = cfg.tank.on_escape == "remove"
     parking_height = float(model.upper[-1]) + 4.0 * float(model.c_lap.re)  # beyond every kernel of the domain
+    # a multiresolution model parks a removed particle's slot where its spare slots wait (`model.park`), and the
+    # slot becomes a spare slot of its resolution
+    park = None if model.park is None else jnp.asarray(model.park, dtype)
     refresh = cfg.multigrid.refresh
     shifting = cfg.shifting
     mr = cfg.multires
@@ -285,7 +288,8 @@ def make_substages(model: Model) -> Stages:
                 (position[:, :-1] >= lower[:-1]) & (position[:, :-1] <= upper[:-1]), axis=1)
             outside = outside & ~removed
             active = active & ~removed
-            position = jnp.where(removed[:, None], position.at[:, -1].set(parking_height), position)
+            parked = position.at[:, -1].set(parking_height) if park is None else jnp.broadcast_to(park, position.shape)
+            position = jnp.where(removed[:, None], parked, position)
             velocity = jnp.where(removed[:, None], 0.0, velocity)
             p = jnp.where(removed, 0.0, p)
         new = ParticleState(position=position, velocity=velocity, pressure=p, time=state.time + dt,

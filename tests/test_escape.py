@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import mpsjax  # noqa: F401
-from mpsjax.config import ConfigError, load_config
+from mpsjax.config import load_config
 from mpsjax.model import build_model
 from mpsjax.step import make_chunk
 
@@ -65,9 +65,31 @@ def test_remove_is_recorded_in_the_result_file(tmp_path):
     assert int(res.diagnostics["removed"].sum()) == 0  # still water: nothing thrown out
 
 
-def test_remove_with_multiresolution_is_rejected():
-    with pytest.raises(ConfigError, match="tank.on_escape"):
-        load_config(CASE, ["tank.on_escape=remove", "multires.enabled=true", "multires.fine_region=[0,0,0.08,0.2]"])
+def test_multiresolution_removal_frees_a_slot_of_its_resolution():
+    """A fine and a coarse particle thrown out of the top of a multiresolution tank: both removed, the run goes on,
+    each slot becomes a spare slot of its own resolution (parked where spare slots wait), and the fluid volume drops
+    by exactly theirs, l0^2 + (2 l0)^2."""
+    sets = ["particle_spacing=0.01", "tank.length=0.4", "tank.height=0.24", "fluid.blocks=[[0.0, 0.0, 0.4, 0.12]]",
+            "reference_height=0.12", "time.dt=5e-4", "probes.pressure=[]", "multires.enabled=true",
+            "multires.fine_region=[-.inf, -.inf, 0.2, .inf]", "multires.spare=0.05", "tank.on_escape=remove"]
+    model, state, params = build_model(load_config(CASE, sets))
+    fluid = (np.asarray(model.kind) == 0) & np.asarray(state.active)
+    pos, scale = np.asarray(state.position), np.asarray(model.scale)
+    launched = []
+    for x, s in ((0.1, 1.0), (0.3, 2.0)):  # the top particle of each side, near its middle
+        side = fluid & (scale == s)
+        top = np.where(side & (pos[:, 1] > pos[side, 1].max() - 1e-9))[0]
+        launched.append(int(top[np.argmin(np.abs(pos[top, 0] - x))]))
+    state = dataclasses.replace(state, velocity=state.velocity.at[np.array(launched)].set(jnp.asarray([0.0, 40.0])))
+    volume = float(np.sum(np.where(fluid, (scale * model.l0) ** 2, 0.0)))
+    nbrs = model.search.allocate(state.position)
+    final, _, d = jax.jit(make_chunk(model, 40))(state, nbrs, params)
+    assert int(jnp.sum(d.removed)) == 2 and int(jnp.sum(d.escaped)) == 0 and bool(jnp.all(d.finite))
+    active = np.asarray(final.active)
+    assert not active[launched].any()
+    np.testing.assert_array_equal(np.asarray(final.position)[launched], np.tile(model.park, (2, 1)))
+    left = np.sum(np.where((np.asarray(model.kind) == 0) & active, (scale * model.l0) ** 2, 0.0))
+    assert left == pytest.approx(volume - 5 * model.l0**2, rel=1e-12)
 
 
 def _launch_up(headroom: float, chunks: int):
