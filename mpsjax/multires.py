@@ -535,14 +535,9 @@ class BorderMapping:
         xij = jnp.stack([gather(points[:, a], idx) for a in range(position.shape[1])])
         xij = xij - position.T[:, :, None]
         r = jnp.where(valid, jnp.sqrt(component_sum(xij * xij)), jnp.inf)
-        # only the border rows list fictitious neighbours: their factors, scattered into ones (padding N dropped),
-        # instead of a gather of the sites' fade over the whole table
-        rows = table.border_rows
-        sub = idx[jnp.minimum(rows, n - 1)]
-        f_slot = (sub >= n) & (sub < m) & (rows < nf)[:, None]
-        seg = jnp.where(f_slot, sub - n, m - n)
-        sub_factor = jnp.where(f_slot, jnp.concatenate([fade, jnp.ones(1, r.dtype)])[seg], 1.0)
-        factor = jnp.ones(idx.shape, r.dtype).at[rows].set(sub_factor, mode="drop")
+        f_slot = ((idx >= n) & valid).at[nf:].set(False)
+        seg = jnp.where(f_slot, idx - n, m - n)
+        factor = jnp.where(f_slot, jnp.concatenate([fade, jnp.ones(1, r.dtype)])[seg], 1.0)
         return Pairs(idx=idx, valid=valid, xij=xij, r=r, parents=table.parents, factor=factor)
 
     def pairs(self, position: jnp.ndarray, table: MappedTable) -> Pairs:
