@@ -106,19 +106,24 @@ def swapped(module: str, replacement):
     return _Swap()
 
 
+def bench_attr(source: str):
+    """NAME of benchmarks/SCRIPT.py, for a source 'SCRIPT:NAME'."""
+    script, attr = source.split(":")
+    spec = importlib.util.spec_from_file_location(f"bench_{script}", Path(__file__).parent / f"{script}.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    return getattr(bench, attr)
+
+
 @contextmanager
 def replaced(spec: str):
     """Context: mpsjax.MODULE.NAME set to NAME of benchmarks/SCRIPT.py (spec 'MODULE.NAME=SCRIPT:NAME'), for the
     functions that the step looks up in their module when it is traced."""
     target, source = spec.split("=")
     module, name = target.rsplit(".", 1)
-    script, attr = source.split(":")
     mod = importlib.import_module(f"mpsjax.{module}")
-    spec_ = importlib.util.spec_from_file_location(f"bench_{script}", Path(__file__).parent / f"{script}.py")
-    bench = importlib.util.module_from_spec(spec_)
-    spec_.loader.exec_module(bench)
     current = getattr(mod, name)
-    setattr(mod, name, getattr(bench, attr))
+    setattr(mod, name, bench_attr(source))
     try:
         yield
     finally:
@@ -162,11 +167,7 @@ def main() -> None:
         assert model_after.n_particles == model.n_particles, "--after-set must keep the particle set"
         nbrs_after = allocate_neighbors(model_after, state)  # its own table: a key may change the table's form
     if args.before_model:
-        script, attr = args.before_model.split(":")
-        spec_ = importlib.util.spec_from_file_location(f"bench_{script}", Path(__file__).parent / f"{script}.py")
-        bench = importlib.util.module_from_spec(spec_)
-        spec_.loader.exec_module(bench)
-        model = getattr(bench, attr)(model)
+        model = bench_attr(args.before_model)(model)
         nbrs = allocate_neighbors(model, state)
     states = {"before": state, "after": state}
     revision = None if args.rev is None else load_revision(args.rev, args.module)

@@ -18,14 +18,9 @@ def no_border_block(system) -> None:
 def multigrid_over_the_domain(model):
     """The model as `build_model` made it before 2026-12-22 (second session): the V-cycle's grid over the whole
     search box, the headroom above the walls included (`--before-model ab_variants:multigrid_over_the_domain`)."""
-    from mpsjax.multigrid import make_layout
+    from mpsjax.model import multigrid_layout
 
-    lay, cfg = model.multigrid, model.cfg
-    m = cfg.multigrid
-    grid = make_layout(model.search.origin, model.search.box, model.l0,
-                       model.c_lap.re * (2 if cfg.multires.enabled else 1), cell=m.cell, coarsest=m.coarsest,
-                       omega=m.omega, sweeps=m.sweeps, symmetric=lay.symmetric, coupled=lay.coupled,
-                       overcorrection=m.overcorrection)
+    grid = multigrid_layout(model.cfg, model.search.origin, model.search.box, model.l0, model.c_lap.re)
     return dataclasses.replace(model, multigrid=grid)
 
 

@@ -25,16 +25,14 @@ def main() -> None:
     ap.add_argument("--replace", default=None, metavar="MODULE.NAME=SCRIPT:NAME",
                     help="count with mpsjax.MODULE.NAME replaced by NAME of benchmarks/SCRIPT.py")
     args = ap.parse_args()
-    if args.replace:
-        import sys
-        from pathlib import Path
+    import sys
+    from contextlib import nullcontext
+    from pathlib import Path
 
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
-        from ab_revision import replaced
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from ab_revision import replaced
 
-        with replaced(args.replace):
-            count(args)
-    else:
+    with replaced(args.replace) if args.replace else nullcontext():
         count(args)
 
 

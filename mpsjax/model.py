@@ -94,6 +94,16 @@ def make_params(cfg: Config, dtype=jnp.float64, **overrides) -> Params:
     return Params(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
 
 
+def multigrid_layout(cfg: Config, origin: np.ndarray, box: np.ndarray, l0: float, re_lap: float) -> MultigridLayout:
+    """The V-cycle's static layout over [origin, origin + box] with the config's `multigrid` settings; a
+    multiresolution model's coarse rows reach twice as far, and its K is asymmetric (LU, no coupled cycle)."""
+    m, mr = cfg.multigrid, cfg.multires.enabled
+    return make_layout(origin, box, l0, re_lap * (2 if mr else 1), cell=m.cell, coarsest=m.coarsest, omega=m.omega,
+                       sweeps=m.sweeps, symmetric=not mr,
+                       coupled=m.coupled and not mr,  # the border system has terms off the table
+                       overcorrection=m.overcorrection)
+
+
 def build_model(cfg: Config, spare: tuple[int, int] | None = None) -> tuple[Model, ParticleState, Params]:
     """Resolve a validated config into the static model, the initial state and the parameters; `spare` gives a
     multiresolution model that many spare (fine, coarse) slots instead of `multires.spare`'s (`grow_slots`)."""
@@ -144,15 +154,11 @@ def build_model(cfg: Config, spare: tuple[int, int] | None = None) -> tuple[Mode
                                        near_cutoff=near_cutoff)
     mg = None
     if cfg.pressure.preconditioner == "multigrid":  # multiresolution: coarse rows reach twice as far
-        m = cfg.multigrid
         # the grid ends at the wall tops: a splash above is aggregated into the top cells (clipped; still a
         # Galerkin product, so the cycle stays SPD), and the headroom costs the V-cycle no cells
         grid_box = np.array(search.box, np.float64)
         grid_box[-1] = min(grid_box[-1], wall_top - float(search.origin[-1]))
-        mg = make_layout(search.origin, grid_box, l0, c_lap.re * (2 if mr.enabled else 1), cell=m.cell,
-                         coarsest=m.coarsest, omega=m.omega, sweeps=m.sweeps, symmetric=not mr.enabled,
-                         coupled=m.coupled and not mr.enabled,  # the border system has terms off the table
-                         overcorrection=m.overcorrection)
+        mg = multigrid_layout(cfg, search.origin, grid_box, l0, c_lap.re)
     model = Model(cfg=cfg, l0=l0, dim=dim, dtype=dtype, kind=kind, c_pnd=c_pnd, c_grad=c_grad, c_lap=c_lap,
                   source=make_source(cfg.pressure.source, cfg.pressure.pnd, cfg.pressure.compressibility_time),
                   is_surface=is_surface, search=search,
