@@ -19,6 +19,7 @@ pressure:
   c_s: 2.0                     # propagation speed of P-PND / P-PND-DF, m/s
 multigrid:
   overcorrection: 1.0          # unscaled: 1.5 (the single-resolution default) took 8.8 instead of 8.0 GMRES steps per step in the multiresolution dam break
+  sweep_table: near            # the V-cycle's fine-level sweeps over the near table (cheaper; GMRES's own product is K) | full
 neighbors:
   skin: 0.6                    # l0; the single-resolution default is 0.45, the border-map results used 0.6
 shifting:

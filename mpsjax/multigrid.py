@@ -336,8 +336,12 @@ def _materialized(x: jnp.ndarray) -> jnp.ndarray:
 
 
 def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callable, diag: jnp.ndarray,
-                        unknown: jnp.ndarray, coupled: Coupling | None = None) -> Callable:
+                        unknown: jnp.ndarray, coupled: Coupling | None = None,
+                        sweep_matvec: Callable | None = None) -> Callable:
     """The V-cycle z = M^-1 r (symmetric: Jacobi sweeps before and after, exact coarsest solve).
+
+    `sweep_matvec` (default `matvec`) is the operator of the fine-level sweeps and residual, e.g. a cheaper
+    approximate K (`ppe.NearOperator`) under flexible GMRES, which takes any fixed linear preconditioner.
 
     With `coupled` (K U P of this K and `hier`) the cycle tracks K x: the first post-smoothing residual is
     r - K x - (K U P) e, so a cycle of s sweeps makes 2s - 1 fine-level products instead of 2s; the same
@@ -401,11 +405,13 @@ def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callab
         # loop over the particles that consumes them, and recomputes each coarse value at every fine point
         return _materialized(smooth(apply, dinv, b, x))
 
+    sweep = matvec if sweep_matvec is None else sweep_matvec
+
     def cycle(r):
-        x = smooth(matvec, fine_dinv, r)
-        rc = restrict_particles(r - matvec(x)).reshape(levels[0].shape)
+        x = smooth(sweep, fine_dinv, r)
+        rc = restrict_particles(r - sweep(x)).reshape(levels[0].shape)
         x = x + jnp.where(unknown, prolong_particles(over * grid_cycle(0, rc)), 0.0)
-        x = smooth(matvec, fine_dinv, r, x)
+        x = smooth(sweep, fine_dinv, r, x)
         return jnp.where(unknown, x, r)  # identity rows stay the identity
 
     def coupled_cycle(r):

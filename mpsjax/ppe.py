@@ -35,6 +35,37 @@ class PoissonSystem:
         return self.diag * x - jnp.sum(self.offdiag * gather(x, self.idx), axis=1)
 
 
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class NearOperator:
+    """K over the near sub-table (the pairs within re_pnd + skin), K's own diagonal: an approximate K for the
+    V-cycle's fine-level sweeps. It leaves out the weights of K's farthest pairs (re_pnd + skin < r < re_lap, about
+    3 % of the off-diagonal sum on a lattice) and reads about half the slots of a product. Fictitious neighbours
+    (multiresolution) take the mean of their parents, as in K."""
+
+    idx: jnp.ndarray  # (N, Kn) the near table, padded with N (N + F with fictitious neighbours)
+    offdiag: jnp.ndarray  # (N, Kn) a w_ij of every non-dummy neighbour of an unknown row i, else 0
+    diag: jnp.ndarray  # (N,) K's diagonal
+    unknown: jnp.ndarray  # (N,) bool
+    parents: jnp.ndarray | None = None  # (F, 2) of the fictitious neighbours, or None
+
+    def matvec(self, x: jnp.ndarray) -> jnp.ndarray:
+        xm = jnp.where(self.unknown, x, 0.0)  # K's columns are the unknowns
+        if self.parents is not None:
+            xm = jnp.concatenate([xm, 0.5 * (xm[self.parents[:, 0]] + xm[self.parents[:, 1]])])
+        return self.diag * x - jnp.sum(self.offdiag * gather(xm, self.idx), axis=1)
+
+
+def near_operator(pairs, w_lap: jnp.ndarray, coef, system: PoissonSystem) -> NearOperator:
+    """The `NearOperator` of K = `system` from the near pairs and their Laplacian weights (0 at dummies); `coef`
+    is 2d/(lambda0 n0), a number or one per row."""
+    coef = jnp.asarray(coef)
+    a_w = (coef[:, None] if coef.ndim == 1 else coef) * w_lap
+    offdiag = jnp.where(system.unknown[:, None], a_w, 0.0)
+    return NearOperator(idx=pairs.idx, offdiag=offdiag, diag=system.diag, unknown=system.unknown,
+                        parents=pairs.parents)
+
+
 def assemble(idx: jnp.ndarray, w_lap: jnp.ndarray, coef: float, unknown: jnp.ndarray,
              counts: jnp.ndarray, shift: jnp.ndarray) -> PoissonSystem:
     """Build K from Laplacian weights `w_lap` (0 for dummy or absent neighbours), coef = 2d/(lambda0 n0).
@@ -93,11 +124,12 @@ def _start(system: PoissonSystem, f, x0, precondition):
     return f, x0, precondition
 
 
-def _info(system: PoissonSystem, f, p, iters, tol) -> SolveInfo:
+def _info(system: PoissonSystem, f, p, iters, tol, res=None) -> SolveInfo:
     """True relative residual after a solve; converged when it meets the tolerance (allowing the rounding of
-    the recursive residual)."""
+    the recursive residual). `res`: ||f - K p||, where the solver already computed it (no product here)."""
     fnorm = jnp.sqrt(jnp.vdot(f, f))
-    res = jnp.sqrt(jnp.sum((f - system.matvec(p)) ** 2))
+    if res is None:
+        res = jnp.sqrt(jnp.sum((f - system.matvec(p)) ** 2))
     rel = jnp.where(fnorm > 0, res / jnp.where(fnorm > 0, fnorm, 1.0), res)
     return SolveInfo(iterations=iters, residual=jax.lax.stop_gradient(rel),
                      converged=jax.lax.stop_gradient(rel <= 10 * tol))
@@ -186,8 +218,8 @@ def solve_fgmres(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: fl
     Why not `jax.scipy.sparse.linalg.gmres` (`solve_gmres`): it preconditions from the left, so it can only stop
     on the preconditioned residual ||M (f - K P)||, and it does not say how many steps it took; here the
     residual estimate inside a cycle is the true one, so a solve stops at the first Arnoldi step that meets
-    ||f - K P|| <= tol ||f|| (checked again on the true residual after each cycle), counts its steps and takes
-    at most `maxiter` of them, as PCG.
+    ||f - K P|| <= tol ||f|| (checked again on the true residual after each cycle, which SolveInfo reports),
+    counts its steps and takes at most `maxiter` of them, as PCG.
     Wrapped in `custom_linear_solve`; the transposed solve runs the same on K^T.
     """
     f, x0, precondition = _start(system, f, x0, precondition)
@@ -206,12 +238,13 @@ def solve_fgmres(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: fl
             return x, r, jnp.sqrt(jnp.vdot(r, r)), steps + k
 
         r0 = b - mv(x_start)
-        x, *_, steps = jax.lax.while_loop(cond, body, (x_start, r0, jnp.sqrt(jnp.vdot(r0, r0)), jnp.asarray(0)))
-        return x, steps
+        x, _, res, steps = jax.lax.while_loop(cond, body, (x_start, r0, jnp.sqrt(jnp.vdot(r0, r0)), jnp.asarray(0)))
+        return x, (steps, res)
 
-    p, iters = jax.lax.custom_linear_solve(system.matvec, f, lambda mv, b: cycles(mv, b, x0),
-                                           lambda mv, b: cycles(mv, b, jnp.zeros_like(b)), has_aux=True)
-    return p, _info(system, f, p, iters, tol)
+    # the loop ends on the true residual of its x, so SolveInfo takes it from there instead of another product
+    p, (iters, res) = jax.lax.custom_linear_solve(system.matvec, f, lambda mv, b: cycles(mv, b, x0),
+                                                  lambda mv, b: cycles(mv, b, jnp.zeros_like(b)), has_aux=True)
+    return p, _info(system, f, p, iters, tol, jax.lax.stop_gradient(res))
 
 
 def solve_gmres(system: PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, tol: float, restart: int,

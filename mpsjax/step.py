@@ -72,6 +72,7 @@ class PressureProblem:
     carrier_j: jnp.ndarray
     preconditioner: multigrid.Hierarchy | None = None  # kept or rebuilt at this step (None: built in the solve)
     coupling: multigrid.Coupling | None = None  # K P of this step to `preconditioner` (`multigrid.coupled`)
+    sweeper: ppe.NearOperator | None = None  # K over the near table for the V-cycle's sweeps (`multigrid.sweep_table`)
     near: object = None  # pair geometry at r* of the near sub-table (short-range operators), None: use `pairs`
     carrier_near: jnp.ndarray | None = None  # non-dummy mask of its slots
     band: jnp.ndarray | None = None  # (N,) the multiresolution border band at r* (`BorderMapping.band`), or None
@@ -138,7 +139,8 @@ def make_pressure_solve(model: Model) -> Callable:
     gmres = ppe.solve_fgmres if model.cfg.multires.gmres == "fgmres" else ppe.solve_gmres
 
     def pressure_solve(system: ppe.PoissonSystem, f: jnp.ndarray, x0: jnp.ndarray, position: jnp.ndarray,
-                       hierarchy: multigrid.Hierarchy | None = None, coupling: multigrid.Coupling | None = None):
+                       hierarchy: multigrid.Hierarchy | None = None, coupling: multigrid.Coupling | None = None,
+                       sweeper: ppe.NearOperator | None = None):
         precondition = None
         if layout is not None:  # the preconditioner carries no derivative
             k = jax.lax.stop_gradient(system)
@@ -148,7 +150,8 @@ def make_pressure_solve(model: Model) -> Callable:
             else:
                 hier = jax.lax.stop_gradient(hierarchy)
             coupling = None if coupling is None else jax.lax.stop_gradient(coupling)
-            precondition = multigrid.make_preconditioner(layout, hier, k.matvec, k.diag, k.unknown, coupling)
+            sweep = None if sweeper is None else jax.lax.stop_gradient(sweeper).matvec
+            precondition = multigrid.make_preconditioner(layout, hier, k.matvec, k.diag, k.unknown, coupling, sweep)
         if model.multires:
             return gmres(system, f, x0, pc.tolerance, model.cfg.multires.restart, pc.max_iterations, precondition)
         return ppe.solve(system, f, x0, pc.tolerance, pc.max_iterations, precondition)
@@ -191,6 +194,8 @@ def make_substages(model: Model) -> Stages:
     mr = cfg.multires
     pnd_dropped = 1.0 - mr.border_pnd if model.multires else 0.0  # the part of the PND term left out in the band
     border_shift = shifting.enabled and shifting.region == "border"
+    # the V-cycle's sweeps over the near table: multiresolution GMRES (any fixed preconditioner), with a multigrid
+    near_sweeps = model.multires and model.multigrid is not None and cfg.multigrid.sweep_table == "near"
 
     def particle_shift(ps, surface, moving, band, params):
         """Particle shifting (`mpsjax.shifting`), limited to the border band with region 'border'."""
@@ -248,16 +253,19 @@ def make_substages(model: Model) -> Stages:
                                             jax.lax.stop_gradient(pred.r_star), k.idx, k.offdiag, k.diag,
                                             k.unknown, block=_block(k))
         carrier_near = None if pn is ps else pn.neighbour_values(carrier, fill=False)
+        sweeper = None
+        if near_sweeps and pn is not ps:
+            sweeper = ppe.near_operator(pn, jnp.where(carrier_near, pn.weight(re_l), 0.0), rows.lap_coef, system)
         return PressureProblem(system=system, rhs=f, pairs=ps, u_star=u_star, r_star=pred.r_star,
                                surface=surface, unknown=unknown, carrier_j=carrier_j, preconditioner=hier, coupling=cpl,
-                               near=None if pn is ps else pn, carrier_near=carrier_near, band=band)
+                               sweeper=sweeper, near=None if pn is ps else pn, carrier_near=carrier_near, band=band)
 
     pressure_solve = make_pressure_solve(model)
 
     def solve(state: ParticleState, prob: PressureProblem):
         """The PPE from the previous pressure; negative pressure clamped to 0."""
         p, info = pressure_solve(prob.system, prob.rhs, state.pressure, prob.r_star, prob.preconditioner,
-                                 prob.coupling)
+                                 prob.coupling, prob.sweeper)
         p = jnp.where(prob.unknown, p, 0.0)
         if pc.clamp_negative:
             p = jnp.maximum(p, 0.0)

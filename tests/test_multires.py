@@ -330,6 +330,54 @@ def test_multigrid_hierarchy_of_the_border_system_is_the_galerkin_product_of_the
     assert np.abs(first_level(build(system, None)) - galerkin).max() > 1e-3 * scale
 
 
+def test_the_near_table_sweep_operator_is_k_over_its_pairs_and_its_v_cycle_keeps_the_gmres_steps():
+    from mpsjax import multigrid
+    from mpsjax.simulate import allocate_neighbors
+    from mpsjax.step import _block, assemble_pressure, row_constants
+
+    model, state, _ = _load("multires_bvp").case(0.1, True)
+    x = state.position
+    table = allocate_neighbors(model, state)
+    n = len(model.kind)
+    unknown = jnp.asarray(model.kind != 2) & (x[:, 1] < 1.9) & state.active
+    rows = row_constants(model)
+    carrier = jnp.asarray(model.kind != 2)
+
+    @jax.jit
+    def operators(t, u):
+        full, near = model.search.pairs(x, t), model.search.near_pairs(x, t)
+        system, carrier_j, w_l = assemble_pressure(model, rows, full, t, u, jnp.asarray(1.0))
+        w_near = jnp.where(near.neighbour_values(carrier, fill=False), near.weight(rows.re_lap), 0.0)
+        return (system, ppe.near_operator(full, jnp.where(carrier_j, w_l, 0.0), rows.lap_coef, system),
+                ppe.near_operator(near, w_near, rows.lap_coef, system))
+
+    system, over_full, over_near = operators(table, unknown)
+    assert over_near.idx.shape[1] < 0.7 * system.idx.shape[1]  # the near table: fewer slots to read
+    v = jnp.asarray(np.random.default_rng(2).normal(size=n))
+    kv = np.asarray(system.matvec(v))
+    # over the whole table it is K itself (fictitious neighbours as the mean of their parents, identity rows)
+    np.testing.assert_allclose(np.asarray(over_full.matvec(v)), kv, rtol=1e-12, atol=1e-9 * np.abs(kv).max())
+    # over the near table it leaves out the farthest pairs only: close to K, and not K
+    gap = np.linalg.norm(np.asarray(over_near.matvec(v)) - kv) / np.linalg.norm(kv)
+    assert 1e-4 < gap < 0.1
+    # the V-cycle sweeping with it preconditions flexible GMRES about as well, to the same pressure
+    f = jnp.where(unknown, jnp.sin(x[:, 0]), 0.0)
+    hier = jax.jit(lambda k, b: multigrid.build(model.multigrid, x, k.idx, k.offdiag, k.diag, k.unknown, block=b))(
+        system, _block(system))
+
+    def solve(sweep):
+        pc = multigrid.make_preconditioner(model.multigrid, hier, system.matvec, system.diag, system.unknown,
+                                           sweep_matvec=sweep)
+        return ppe.solve_fgmres(system, f, jnp.zeros(n), 1e-8, 50, 2000, pc)
+
+    p_full, info_full = jax.jit(lambda: solve(None))()
+    p_near, info_near = jax.jit(lambda: solve(over_near.matvec))()
+    assert bool(info_full.converged) and bool(info_near.converged)
+    assert int(info_near.iterations) <= int(info_full.iterations) + 2
+    scale = np.abs(np.asarray(p_full)).max()
+    np.testing.assert_allclose(np.asarray(p_near), np.asarray(p_full), atol=1e-6 * scale)
+
+
 def test_multires_pressure_of_the_fine_half_matches_the_single_resolution_bvp():
     bvp = _load("multires_bvp")
     l0 = 0.05

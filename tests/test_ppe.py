@@ -124,8 +124,12 @@ def test_fgmres_solves_an_asymmetric_system_through_restarts_and_counts_its_step
     assert bool(info_jax.converged) and int(info_jax.iterations) % 8 == 0
     assert steps <= int(info_jax.iterations)  # stops at the step, not at the end of the cycle
     # the Jacobi-preconditioned residual estimate is the true residual: one step fewer would not have met tol
-    _, short = ppe.solve_fgmres(k, f, jnp.zeros_like(f), 1e-10, 8, steps - 1)
+    p_short, short = ppe.solve_fgmres(k, f, jnp.zeros_like(f), 1e-10, 8, steps - 1)
     assert float(short.residual) > 1e-10 and int(short.iterations) == steps - 1
+    # the residual it reports (the loop's own, no product of its own) is the true one of the P it returns
+    for q, inf in ((p, info), (p_short, short)):
+        true = float(jnp.linalg.norm(jnp.where(unknown, f, 0.0) - k.matvec(q)) / jnp.linalg.norm(f))
+        assert float(inf.residual) == pytest.approx(true, rel=1e-6)
     _, warm = ppe.solve_fgmres(k, f, p_true, 1e-10, 8, 2000)
     assert int(warm.iterations) == 0 and bool(warm.converged)
 
