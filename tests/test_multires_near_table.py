@@ -14,7 +14,8 @@ def test_the_near_table_of_the_border_map_holds_its_close_pairs_and_a_run_with_i
 
     sets = ["particle_spacing=0.01", "tank.length=0.4", "tank.height=0.24", "fluid.blocks=[[0.0, 0.0, 0.16, 0.12]]",
             "reference_height=0.12", "time.dt=5e-4", "time.end=0.2", "time.output_every=0.05", "probes.pressure=[]",
-            "multires.enabled=true", "multires.fine_region=[0.2, -.inf, .inf, .inf]", "multires.spare=1.0"]
+            "multires.enabled=true", "multires.fine_region=[0.2, -.inf, .inf, .inf]", "multires.spare=1.0",
+            "multigrid.sweep_table=full"]  # the V-cycle's near-table sweeps need the near table: the same cycle both
     with_near = run(load_config(None, sets))
     without = run(load_config(None, [*sets, "neighbors.near_table=false"]))
     assert with_near.diagnostics["converted"].sum() > 0  # the front crossed the border: both resolutions flow
