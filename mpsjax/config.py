@@ -193,8 +193,8 @@ class MultigridConfig:
                          "the preconditioner only: the pressure keeps the PCG tolerance)")
     sweep_table: str = _spec("near", choices=("full", "near"),
                              doc="operator of the fine-level sweeps under multiresolution GMRES: 'near', K over "
-                                 "the near table (pairs within re_pnd + skin: about half the slots, ~3 % of K's "
-                                 "off-diagonal weight left out); 'full', K itself")
+                                 "the near table (pairs within re_pnd / re_grad + skin: about half the slots, "
+                                 "~3 % of K's off-diagonal weight left out); 'full', K itself")
     coupled: bool = _spec(True, doc="residual after the coarse correction from K P in stencil form: one "
                                     "fine-level product fewer per V-cycle, the same cycle to rounding (single "
                                     "resolution; false: from a product)")

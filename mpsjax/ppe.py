@@ -38,10 +38,11 @@ class PoissonSystem:
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class NearOperator:
-    """K over the near sub-table (the pairs within re_pnd + skin), K's own diagonal: an approximate K for the
-    V-cycle's fine-level sweeps. It leaves out the weights of K's farthest pairs (re_pnd + skin < r < re_lap, about
-    3 % of the off-diagonal sum on a lattice) and reads about half the slots of a product. Fictitious neighbours
-    (multiresolution) take the mean of their parents, as in K."""
+    """K over the near sub-table (the pairs within max(re_pnd, re_grad, collision distance) + skin at its build),
+    K's own diagonal: an approximate K for the V-cycle's fine-level sweeps. It leaves out the weights of K's
+    farthest pairs (beyond that radius, within re_lap: about 3 % of the off-diagonal sum on a lattice) and reads
+    about half the slots of a product. Fictitious neighbours (multiresolution) take the mean of their parents, as
+    in K."""
 
     idx: jnp.ndarray  # (N, Kn) the near table, padded with N (N + F with fictitious neighbours)
     offdiag: jnp.ndarray  # (N, Kn) a w_ij of every non-dummy neighbour of an unknown row i, else 0
