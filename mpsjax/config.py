@@ -192,12 +192,13 @@ class MultigridConfig:
     refresh: int = _spec(10, lo=1, hi=10000, doc="steps between rebuilds of the hierarchy (1 = every step; "
                          "the preconditioner only: the pressure keeps the PCG tolerance)")
     sweep_table: str = _spec("near", choices=("full", "near"),
-                             doc="operator of the fine-level sweeps under multiresolution GMRES: 'near', K over "
-                                 "the near table (pairs within re_pnd / re_grad + skin: about half the slots, "
-                                 "~3 % of K's off-diagonal weight left out); 'full', K itself")
-    coupled: bool = _spec(True, doc="residual after the coarse correction from K P in stencil form: one "
-                                    "fine-level product fewer per V-cycle, the same cycle to rounding (single "
-                                    "resolution; false: from a product)")
+                             doc="operator of the V-cycle's fine-level sweeps: 'near', K over the near table "
+                                 "(pairs within max(re_pnd, re_grad, collision distance) + skin: about half the "
+                                 "slots, ~3 % of K's off-diagonal weight left out; still SPD for PCG); 'full', K "
+                                 "itself. Needs neighbors.near_table (else K)")
+    coupled: bool = _spec(True, doc="residual after the coarse correction from A P in stencil form (A: the "
+                                    "sweeps' operator): one fine-level product fewer per V-cycle, the same cycle "
+                                    "to rounding (single resolution; false: from a product)")
 
 
 @dataclass(frozen=True)

@@ -161,9 +161,11 @@ def with_slots(layout: MultigridLayout, hier: Hierarchy, insert: Callable) -> Hi
 
 def refreshed(layout: MultigridLayout, hier: Hierarchy, step: jnp.ndarray, every: int, position: jnp.ndarray,
               idx: jnp.ndarray, offdiag: jnp.ndarray, diag: jnp.ndarray,
-              unknown: jnp.ndarray, block: tuple | None = None) -> tuple[Hierarchy, Coupling | None]:
+              unknown: jnp.ndarray, block: tuple | None = None,
+              sweep: tuple | None = None) -> tuple[Hierarchy, Coupling | None]:
     """`hier` while it is younger than `every` steps, else a new one built from K at `step` (a real branch), and
-    with `layout.coupled` this step's `Coupling` to it (else None).
+    with `layout.coupled` this step's `Coupling` to it (else None) of the sweeps' operator: K, or the (idx,
+    offdiag) of `sweep` (`ppe.NearOperator`, K's diagonal).
 
     A hierarchy a few steps old is still a symmetric positive definite preconditioner (the smoothing uses the
     current K, the coarse levels the older one) and converges as fast: PCG iterations at tolerance 1e-4 in the
@@ -171,9 +173,10 @@ def refreshed(layout: MultigridLayout, hier: Hierarchy, step: jnp.ndarray, every
     A coupled hierarchy is also rebuilt when a pair of K reaches past the stencil of the cells its particles
     had at the build; built at this step's positions, every pair of K fits (re_lap <= radius x cell)."""
     def rebuild(_):
-        return fresh(layout, position, idx, offdiag, diag, unknown, built=step, block=block)
+        return fresh(layout, position, idx, offdiag, diag, unknown, built=step, block=block, sweep=sweep)
 
-    old = coupling(layout, hier, idx, offdiag, diag, unknown) if layout.coupled else None
+    s_idx, s_off = (idx, offdiag) if sweep is None else sweep
+    old = coupling(layout, hier, s_idx, s_off, diag, unknown) if layout.coupled else None
     due = step - hier.built >= every
     if old is not None:
         due = due | ~old.exact
@@ -321,11 +324,13 @@ def build(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offd
 
 def fresh(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offdiag: jnp.ndarray, diag: jnp.ndarray,
           unknown: jnp.ndarray, built: jnp.ndarray | int = 0,
-          block: tuple | None = None) -> tuple[Hierarchy, Coupling | None]:
+          block: tuple | None = None, sweep: tuple | None = None) -> tuple[Hierarchy, Coupling | None]:
     """A hierarchy built from K at `position` (with the off-table `block`, as in `build`) and, with
-    `layout.coupled`, K's `Coupling` to it (else None; a coupled layout takes no block)."""
+    `layout.coupled`, the `Coupling` to it of the sweeps' operator, K or the (idx, offdiag) of `sweep` (else None;
+    a coupled layout takes no block)."""
     hier = build(layout, position, idx, offdiag, diag, unknown, built=built, block=block)
-    return hier, (coupling(layout, hier, idx, offdiag, diag, unknown) if layout.coupled else None)
+    s_idx, s_off = (idx, offdiag) if sweep is None else sweep
+    return hier, (coupling(layout, hier, s_idx, s_off, diag, unknown) if layout.coupled else None)
 
 
 def _materialized(x: jnp.ndarray) -> jnp.ndarray:
@@ -343,9 +348,9 @@ def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callab
     `sweep_matvec` (default `matvec`) is the operator of the fine-level sweeps and residual, e.g. a cheaper
     approximate K (`ppe.NearOperator`) under flexible GMRES, which takes any fixed linear preconditioner.
 
-    With `coupled` (K U P of this K and `hier`) the cycle tracks K x: the first post-smoothing residual is
-    r - K x - (K U P) e, so a cycle of s sweeps makes 2s - 1 fine-level products instead of 2s; the same
-    operator to rounding where `coupled.exact` (`refreshed` rebuilds the hierarchy where it is not, and one built
+    With `coupled` (A U P of the sweeps' operator A and `hier`) the cycle tracks A x: the first post-smoothing
+    residual is r - A x - (A U P) e, so a cycle of s sweeps makes 2s - 1 fine-level products instead of 2s; the
+    same operator to rounding where `coupled.exact` (`refreshed` rebuilds the hierarchy where it is not, and one built
     at the positions of K is). No branch on it here: under vmap a branch would run both sides."""
     levels = layout.levels
     omega, sweeps, over = layout.omega, layout.sweeps, layout.overcorrection
@@ -418,14 +423,14 @@ def make_preconditioner(layout: MultigridLayout, hier: Hierarchy, matvec: Callab
         x, kx = jnp.zeros_like(r), jnp.zeros_like(r)
         for _ in range(sweeps):
             x = x + omega * fine_dinv * (r - kx)
-            kx = matvec(x)
+            kx = sweep(x)
         e = over * grid_cycle(0, restrict_particles(r - kx).reshape(levels[0].shape))
         x = x + jnp.where(unknown, prolong_particles(e), 0.0)
         kx = kx + apply_coupling(layout, coupled, e)
         for s in range(sweeps):
             x = x + omega * fine_dinv * (r - kx)
             if s < sweeps - 1:
-                kx = matvec(x)
+                kx = sweep(x)
         return jnp.where(unknown, x, r)
 
     return cycle if coupled is None else coupled_cycle

@@ -62,7 +62,10 @@ def near_operator(pairs, w_lap: jnp.ndarray, coef, system: PoissonSystem) -> Nea
     is 2d/(lambda0 n0), a number or one per row."""
     coef = jnp.asarray(coef)
     a_w = (coef[:, None] if coef.ndim == 1 else coef) * w_lap
-    offdiag = jnp.where(system.unknown[:, None], a_w, 0.0)
+    keep = system.unknown[:, None]
+    if pairs.parents is None:  # K's entries: unknown rows and columns (the coupling reads them as they are)
+        keep = keep & gather(system.unknown, pairs.idx, fill=False)
+    offdiag = jnp.where(keep, a_w, 0.0)
     return NearOperator(idx=pairs.idx, offdiag=offdiag, diag=system.diag, unknown=system.unknown,
                         parents=pairs.parents)
 

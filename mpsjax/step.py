@@ -131,6 +131,11 @@ def _block(system: ppe.PoissonSystem) -> tuple | None:
     return (system.rows, system.cols, system.vals) if isinstance(system, multires.BorderSystem) else None
 
 
+def _sweep_table(sweeper: ppe.NearOperator | None) -> tuple | None:
+    """(idx, offdiag) of the V-cycle's sweep operator for its coupling, None for K's own (no gradient)."""
+    return None if sweeper is None else jax.lax.stop_gradient((sweeper.idx, sweeper.offdiag))
+
+
 def make_pressure_solve(model: Model) -> Callable:
     """(K, f, x0, positions[, hierarchy]) -> (P, SolveInfo): PCG (single resolution) or GMRES (multiresolution,
     asymmetric K), preconditioned by Jacobi or by the multigrid V-cycle: on the given hierarchy, else on one built
@@ -146,7 +151,7 @@ def make_pressure_solve(model: Model) -> Callable:
             k = jax.lax.stop_gradient(system)
             if hierarchy is None:
                 hier, coupling = multigrid.fresh(layout, jax.lax.stop_gradient(position), k.idx, k.offdiag, k.diag,
-                                                 k.unknown, block=_block(k))
+                                                 k.unknown, block=_block(k), sweep=_sweep_table(sweeper))
             else:
                 hier = jax.lax.stop_gradient(hierarchy)
             coupling = None if coupling is None else jax.lax.stop_gradient(coupling)
@@ -194,8 +199,9 @@ def make_substages(model: Model) -> Stages:
     mr = cfg.multires
     pnd_dropped = 1.0 - mr.border_pnd if model.multires else 0.0  # the part of the PND term left out in the band
     border_shift = shifting.enabled and shifting.region == "border"
-    # the V-cycle's sweeps over the near table: multiresolution GMRES (any fixed preconditioner), with a multigrid
-    near_sweeps = model.multires and model.multigrid is not None and cfg.multigrid.sweep_table == "near"
+    # the V-cycle's sweeps over the near table (`multigrid.sweep_table`): under GMRES any fixed preconditioner,
+    # under PCG a symmetric V-cycle of the SPD near-table K
+    near_sweeps = model.multigrid is not None and cfg.multigrid.sweep_table == "near"
 
     def particle_shift(ps, surface, moving, band, params):
         """Particle shifting (`mpsjax.shifting`), limited to the border band with region 'border'."""
@@ -246,16 +252,16 @@ def make_substages(model: Model) -> Stages:
             dummy_j = ps.valid & ~carrier_j
             g_dot_x = sum(gvec[a] * ps.xij[a] for a in range(model.dim))
             f = f + lap_coef * rho * jnp.sum(jnp.where(dummy_j, w_l * g_dot_x, 0.0), axis=1)
+        carrier_near = None if pn is ps else pn.neighbour_values(carrier, fill=False)
+        sweeper = None
+        if near_sweeps and pn is not ps:
+            sweeper = ppe.near_operator(pn, jnp.where(carrier_near, pn.weight(re_l), 0.0), rows.lap_coef, system)
         hier, cpl = state.preconditioner, None
         if hier is not None:  # the multigrid hierarchy kept between steps, rebuilt every `refresh` steps
             k = jax.lax.stop_gradient(system)
             hier, cpl = multigrid.refreshed(model.multigrid, hier, state.step, refresh,
                                             jax.lax.stop_gradient(pred.r_star), k.idx, k.offdiag, k.diag,
-                                            k.unknown, block=_block(k))
-        carrier_near = None if pn is ps else pn.neighbour_values(carrier, fill=False)
-        sweeper = None
-        if near_sweeps and pn is not ps:
-            sweeper = ppe.near_operator(pn, jnp.where(carrier_near, pn.weight(re_l), 0.0), rows.lap_coef, system)
+                                            k.unknown, block=_block(k), sweep=_sweep_table(sweeper))
         return PressureProblem(system=system, rhs=f, pairs=ps, u_star=u_star, r_star=pred.r_star,
                                surface=surface, unknown=unknown, carrier_j=carrier_j, preconditioner=hier, coupling=cpl,
                                sweeper=sweeper, near=None if pn is ps else pn, carrier_near=carrier_near, band=band)

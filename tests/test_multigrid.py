@@ -209,17 +209,62 @@ def test_coupling_to_an_aged_hierarchy_forces_a_rebuild():
     assert int(due.built) == 16
 
 
-def test_dam_break_with_coupled_cycle_equals_product_cycle():
+@pytest.mark.parametrize("table", ["full", "near"])
+def test_dam_break_with_coupled_cycle_equals_product_cycle(table):
+    """Also over the near table, whose Dirichlet (surface) columns change between the hierarchy's builds."""
     from mpsjax.simulate import run
 
     case = {"case": "mini", "particle_spacing": 0.01, "reference_height": 0.24,
             "tank": {"length": 0.4, "height": 0.4}, "fluid": {"blocks": [[0, 0, 0.12, 0.24]]},
             "time": {"dt": 5e-4, "end": 0.05, "output_every": 0.05},
             "probes": {"pressure": [{"name": "P1", "position": [0.0, 0.005]}]}}
-    plain = run(load_config(case, ["multigrid.coupled=false"]))
-    coupled = run(load_config(case, ["multigrid.coupled=true"]))
+    plain = run(load_config(case, ["multigrid.coupled=false", f"multigrid.sweep_table={table}"]))
+    coupled = run(load_config(case, ["multigrid.coupled=true", f"multigrid.sweep_table={table}"]))
     assert coupled.model.multigrid.coupled and not plain.model.multigrid.coupled
     pp, pc = plain.probes["P1"], coupled.probes["P1"]
     assert np.max(np.abs(pp)) > 1000
     assert np.max(np.abs(pc - pp)) < 1e-6 * np.max(np.abs(pp))
     assert np.array_equal(coupled.diagnostics["ppe_iterations"], plain.diagnostics["ppe_iterations"])
+
+
+def test_near_table_sweeps_keep_the_single_resolution_cycle_spd_and_the_pcg_iterations():
+    """Sweeps over the near table (K without its farthest pairs, K's diagonal) are a V-cycle of an SPD matrix:
+    still a symmetric positive-definite preconditioner for PCG, about as strong, to the same pressure; coupled to
+    the near-table K (A U P in stencil form) it is the same cycle with one near product fewer."""
+    from mpsjax.kernel import weight
+
+    model, pos, k = _system(dict(TANK, particle_spacing=0.02), perturb=0.2)
+    lay = model.multigrid
+    assert lay.coupled
+    nbrs = model.search.allocate(pos)
+    near = model.search.near_pairs(pos, nbrs)
+    assert near.idx.shape[1] < 0.7 * k.idx.shape[1]  # fewer slots to read than K
+    carrier = jnp.asarray(model.kind != 2)
+    w = jnp.where(near.neighbour_values(carrier, fill=False), weight(near.r, model.c_lap.re), 0.0)
+    sweeper = ppe.near_operator(near, w, 4 / (model.c_lap.lambda0 * model.c_lap.n0), k)
+    n = k.diag.shape[0]
+    v = jax.random.normal(jax.random.PRNGKey(5), (n,))
+    kv = k.matvec(v)
+    gap = float(jnp.linalg.norm(sweeper.matvec(v) - kv) / jnp.linalg.norm(kv))
+    assert 1e-4 < gap < 0.1  # close to K, and not K
+    hier = multigrid.build(lay, pos, k.idx, k.offdiag, k.diag, k.unknown)
+    product = _dense(jax.jit(multigrid.make_preconditioner(lay, hier, k.matvec, k.diag, k.unknown,
+                                                           sweep_matvec=sweeper.matvec)), n)
+    assert np.allclose(product, product.T, atol=1e-10 * np.abs(product).max())
+    assert np.linalg.eigvalsh(0.5 * (product + product.T)).min() > 0
+    cpl = multigrid.coupling(lay, hier, sweeper.idx, sweeper.offdiag, k.diag, k.unknown)
+    assert bool(cpl.exact)
+    coupled = _dense(jax.jit(multigrid.make_preconditioner(lay, hier, k.matvec, k.diag, k.unknown, cpl,
+                                                           sweep_matvec=sweeper.matvec)), n)
+    assert np.allclose(coupled, product, rtol=0, atol=1e-12 * np.abs(product).max())
+    f = jnp.where(k.unknown, jnp.sin(7 * pos[:, 0]) + 1.0, 0.0)
+
+    def solve(sweep, c):
+        pc = multigrid.make_preconditioner(lay, hier, k.matvec, k.diag, k.unknown, c, sweep_matvec=sweep)
+        return ppe.solve(k, f, jnp.zeros(n), 1e-10, 500, pc)
+
+    p_full, info_full = jax.jit(lambda: solve(None, None))()
+    p_near, info_near = jax.jit(lambda: solve(sweeper.matvec, cpl))()
+    assert bool(info_full.converged) and bool(info_near.converged)
+    assert int(info_near.iterations) <= int(info_full.iterations) + 2
+    np.testing.assert_allclose(np.asarray(p_near), np.asarray(p_full), atol=1e-8 * np.abs(np.asarray(p_full)).max())
