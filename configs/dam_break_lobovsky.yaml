@@ -27,6 +27,10 @@ pressure:
   gradient: corrected          # minimum-pressure gradient with a corrective matrix | minimum | plain
   tolerance: 1.0e-4            # PCG relative residual (pressure within 2e-4 rho g H of an exact solve)
   preconditioner: multigrid    # multigrid (cell-aggregation V-cycle, ~7x fewer iterations here) | jacobi
+multigrid:
+  refresh: 10                  # steps between rebuilds of the V-cycle's hierarchy
+  sweep_table: near            # the V-cycle's sweeps over the near table (PCG's own product is K; 0.9x per step) | full
+  coupled: true                # the residual after the coarse correction in stencil form (one product fewer)
 neighbors:
   backend: strips              # strips (mpsjax column strips) | cells (mpsjax sorted cell list) | jax-md
   skin: 0.45                   # extra search radius, l0: the table is kept until a particle moved skin/2

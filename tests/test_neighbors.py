@@ -236,13 +236,19 @@ def test_overflow_of_the_near_table_is_flagged(models):
 
 
 def test_step_with_the_near_table_equals_the_step_without():
-    """The short-range operators read the near sub-table; the particles and pressures stay the same to rounding."""
+    """The short-range operators read the near sub-table; the particles and pressures stay the same to rounding.
+    Both runs sweep the V-cycle over K (`multigrid.sweep_table=full`): its near-table sweeps need the near table,
+    and a different preconditioner moves the pressure within the PCG tolerance, not to rounding."""
     from mpsjax.simulate import run
 
-    over = ["time.end=0.02", "time.output_every=0.01"]
+    over = ["time.end=0.02", "time.output_every=0.01", "multigrid.sweep_table=full"]
     with_near = run(load_config(MINI, over)).state
     without = run(load_config(MINI, [*over, "neighbors.near_table=false"])).state
     scale = float(jnp.max(without.pressure))
     assert scale > 100.0  # the column is loaded
     np.testing.assert_allclose(np.asarray(with_near.pressure), np.asarray(without.pressure), rtol=0, atol=1e-9 * scale)
     np.testing.assert_allclose(np.asarray(with_near.position), np.asarray(without.position), rtol=0, atol=1e-12)
+    near_sweeps = run(load_config(MINI, over[:2])).state  # the default: near-table sweeps, to the PCG tolerance
+    gap = float(jnp.max(jnp.abs(near_sweeps.pressure - without.pressure))) / scale
+    print(f"near-table sweeps: max |dp| = {gap:.2e} of the peak")
+    assert 1e-12 < gap < 1e-4
