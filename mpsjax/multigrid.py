@@ -175,8 +175,7 @@ def refreshed(layout: MultigridLayout, hier: Hierarchy, step: jnp.ndarray, every
     def rebuild(_):
         return fresh(layout, position, idx, offdiag, diag, unknown, built=step, block=block, sweep=sweep)
 
-    s_idx, s_off = (idx, offdiag) if sweep is None else sweep
-    old = coupling(layout, hier, s_idx, s_off, diag, unknown) if layout.coupled else None
+    old = _sweep_coupling(layout, hier, idx, offdiag, diag, unknown, sweep)
     due = step - hier.built >= every
     if old is not None:
         due = due | ~old.exact
@@ -329,8 +328,16 @@ def fresh(layout: MultigridLayout, position: jnp.ndarray, idx: jnp.ndarray, offd
     `layout.coupled`, the `Coupling` to it of the sweeps' operator, K or the (idx, offdiag) of `sweep` (else None;
     a coupled layout takes no block)."""
     hier = build(layout, position, idx, offdiag, diag, unknown, built=built, block=block)
+    return hier, _sweep_coupling(layout, hier, idx, offdiag, diag, unknown, sweep)
+
+
+def _sweep_coupling(layout: MultigridLayout, hier: Hierarchy, idx: jnp.ndarray, offdiag: jnp.ndarray,
+                    diag: jnp.ndarray, unknown: jnp.ndarray, sweep: tuple | None) -> Coupling | None:
+    """With `layout.coupled`, the `Coupling` to `hier` of the sweeps' operator: K, or the (idx, offdiag) of `sweep`."""
+    if not layout.coupled:
+        return None
     s_idx, s_off = (idx, offdiag) if sweep is None else sweep
-    return hier, (coupling(layout, hier, s_idx, s_off, diag, unknown) if layout.coupled else None)
+    return coupling(layout, hier, s_idx, s_off, diag, unknown)
 
 
 def _materialized(x: jnp.ndarray) -> jnp.ndarray:
