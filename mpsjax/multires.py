@@ -526,8 +526,9 @@ class BorderMapping:
 
     def _geometry(self, position: jnp.ndarray, table: MappedTable, idx: jnp.ndarray, fade: jnp.ndarray) -> Pairs:
         """Pair geometry of the rows `idx` (point indices over real, then fictitious particles) with the sites'
-        fade as the factor of fictitious slots; only fine rows list fictitious particles."""
-        n, nf = position.shape[0], self.n_fine
+        fade as the factor of fictitious slots. Only the map's border rows list fictitious particles, so the
+        factor is 1 elsewhere and only those rows are looked at (a scatter of R rows, not a gather of N)."""
+        n = position.shape[0]
         fpos = 0.5 * (position[table.parents[:, 0]] + position[table.parents[:, 1]])
         points = jnp.concatenate([position, fpos])
         m = points.shape[0]
@@ -535,9 +536,9 @@ class BorderMapping:
         xij = jnp.stack([gather(points[:, a], idx) for a in range(position.shape[1])])
         xij = xij - position.T[:, :, None]
         r = jnp.where(valid, jnp.sqrt(component_sum(xij * xij)), jnp.inf)
-        f_slot = ((idx >= n) & valid).at[nf:].set(False)
-        seg = jnp.where(f_slot, idx - n, m - n)
-        factor = jnp.where(f_slot, jnp.concatenate([fade, jnp.ones(1, r.dtype)])[seg], 1.0)
+        rows = table.border_rows
+        site = jnp.concatenate([jnp.ones(n, r.dtype), fade, jnp.ones(1, r.dtype)])  # real, fictitious, padding
+        factor = jnp.ones_like(r).at[rows].set(site[idx[jnp.minimum(rows, n - 1)]], mode="drop")
         return Pairs(idx=idx, valid=valid, xij=xij, r=r, parents=table.parents, factor=factor)
 
     def pairs(self, position: jnp.ndarray, table: MappedTable) -> Pairs:
@@ -837,17 +838,19 @@ def assemble(pairs: Pairs, w_lap: jnp.ndarray, coef: jnp.ndarray, unknown: jnp.n
     """
     n = unknown.shape[0]
     idx = pairs.idx
-    fict = (idx >= n) & pairs.valid
-    f = jnp.clip(idx - n, 0, pairs.parents.shape[0] - 1)
-    pa = jnp.where(fict, pairs.parents[f, 0], jnp.minimum(idx, n))
-    a_w = coef[:, None] * w_lap
-    unk_p = jnp.concatenate([unknown, jnp.zeros(1, bool)])
-    half = jnp.where(fict, 0.5, 1.0)
-    off_a = jnp.where(unknown[:, None] & unk_p[pa], half * a_w, 0.0)
+    # fictitious slots sit in the border `rows` only: their columns and halves are set over those rows alone
     r = jnp.minimum(rows, n - 1)
     used = (rows < n)[:, None]
-    fict_r = fict[r] & used
-    pb = jnp.where(fict_r, pairs.parents[f[r], 1], n)
+    idx_r = idx[r]
+    fict_r = (idx_r >= n) & pairs.valid[r] & used
+    f_r = jnp.clip(idx_r - n, 0, pairs.parents.shape[0] - 1)
+    pa = jnp.minimum(idx, n).at[rows].set(jnp.where(fict_r, pairs.parents[f_r, 0], jnp.minimum(idx_r, n)),
+                                          mode="drop")
+    a_w = coef[:, None] * w_lap
+    unk_p = jnp.concatenate([unknown, jnp.zeros(1, bool)])
+    off_a = jnp.where(unknown[:, None] & unk_p[pa], a_w, 0.0)
+    off_a = off_a.at[rows].multiply(jnp.where(fict_r, 0.5, 1.0), mode="drop")
+    pb = jnp.where(fict_r, pairs.parents[f_r, 1], n)
     off_b = jnp.where(unknown[r][:, None] & unk_p[pb] & fict_r, 0.5 * a_w[r], 0.0)
     (col_b, val_b), _ = compact_rows(fict_r, fict_per_row, pb, off_b, fill=(n, 0.0))
     diag = jnp.where(unknown, jnp.sum(jnp.where(counts, a_w, 0.0), axis=1) + shift, 1.0)
