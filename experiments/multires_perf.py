@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 from mpsjax.config import load_config  # noqa: E402
 from mpsjax.model import build_model  # noqa: E402
 from mpsjax.simulate import allocate_neighbors  # noqa: E402
-from mpsjax.step import make_step  # noqa: E402
+from mpsjax.step import make_chunk, make_step  # noqa: E402
 
 LENGTH, HEIGHT, DEPTH = 120.0, 10.0, 8.0
 
@@ -59,26 +59,36 @@ def _snap(l0: float) -> float:
     return LENGTH / (2 * k)
 
 
-def prepare(cfg):
-    """A setup ready to time: built, its table or map allocated, its step compiled by one warm-up step. Returns
-    (advance, info): advance(k) runs k more steps from where the last call stopped and returns their seconds and
-    PPE iterations; info holds the sizes, the warm-up seconds and a callable that says whether the table overflowed."""
+def prepare(cfg, chunk: int | None = None):
+    """A setup ready to time: built, its table or map allocated, its step compiled by one warm-up call. Returns
+    (advance, info): advance(k) runs k more steps from where the last call stopped and returns the seconds per step
+    of each timed call and the PPE iterations of every step; info holds the sizes, the warm-up seconds and a
+    callable that says whether the table overflowed.
+
+    With `chunk` the steps run as `mpsjax run` runs them, `chunk` at a time in one scanned program
+    (`step.make_chunk`; advance(k) takes k a multiple of it, one time per chunk); without it one jitted step per
+    call, each waited for. A single-step call costs more than a step of a chunk, the more the larger the model
+    (XLA's CPU runtime sets up the program's buffers at every call): 6.2-7.0 s against 3.2-4.3 s per step all
+    fine, 3.2-3.6 s against 2.0-2.5 s for 75 % coarse (2026-12-24, 2 cores)."""
     model, state, params = build_model(cfg)
     t0 = time.perf_counter()
     nbrs = allocate_neighbors(model, state)
-    step = jax.jit(make_step(model))
-    state, nbrs, _ = step(state, nbrs, params)
+    run = jax.jit(make_step(model) if chunk is None else make_chunk(model, chunk))
+    state, nbrs, _ = run(state, nbrs, params)
     jax.block_until_ready(state.position)
     carry = {"state": state, "nbrs": nbrs}
+    per_call = 1 if chunk is None else chunk
 
     def advance(k: int) -> tuple[list[float], list[int]]:
+        if k % per_call:
+            raise SystemExit(f"{k} steps do not split into chunks of {per_call}")
         times, its = [], []
-        for _ in range(k):
+        for _ in range(k // per_call):
             t = time.perf_counter()
-            carry["state"], carry["nbrs"], d = step(carry["state"], carry["nbrs"], params)
+            carry["state"], carry["nbrs"], d = run(carry["state"], carry["nbrs"], params)
             jax.block_until_ready(carry["state"].position)
-            times.append(time.perf_counter() - t)
-            its.append(int(d.ppe_iterations))
+            times.append((time.perf_counter() - t) / per_call)
+            its.extend(np.atleast_1d(np.asarray(d.ppe_iterations)).astype(int).tolist())
         return times, its
 
     info = {"n_particles": model.n_particles, "n_fluid": model.n_fluid, "warmup_s": time.perf_counter() - t0,
@@ -93,20 +103,21 @@ def _summary(info: dict, times: list[float], its: list[int]) -> dict:
             "overflow": info["overflow"](), "warmup_s": info["warmup_s"]}
 
 
-def time_steps(cfg, steps: int) -> dict:
-    """Mean seconds per step over `steps` steps after one warm-up (compile) step (and the median, the fastest and
-    every step's time: the work of a step is deterministic, so their spread is the machine's noise)."""
-    advance, info = prepare(cfg)
+def time_steps(cfg, steps: int, chunk: int | None = None) -> dict:
+    """Mean seconds per step over `steps` steps after one warm-up (compile) call (and the median, the fastest and
+    every timed call's: the work of a step is deterministic, so their spread is the machine's noise); `chunk` as
+    in `prepare`."""
+    advance, info = prepare(cfg, chunk)
     return _summary(info, *advance(steps))
 
 
-def time_interleaved(cfgs: dict, steps: int, rounds: int) -> tuple[dict, list[dict]]:
+def time_interleaved(cfgs: dict, steps: int, rounds: int, chunked: bool = True) -> tuple[dict, list[dict]]:
     """`time_steps` for several setups at once, all compiled first, then steps / rounds steps of each in turn for
-    `rounds` rounds: the machine's slow minutes then fall on every setup alike. Also returns each round's mean
-    seconds per step by setup."""
+    `rounds` rounds (one chunk of steps / rounds each where `chunked`): the machine's slow minutes then fall on
+    every setup alike. Also returns each round's mean seconds per step by setup."""
     if rounds < 1 or steps % rounds:
         raise SystemExit(f"--rounds must be >= 1 and divide --steps ({steps}); got {rounds}")
-    ready = {name: prepare(cfg) for name, cfg in cfgs.items()}
+    ready = {name: prepare(cfg, steps // rounds if chunked else None) for name, cfg in cfgs.items()}
     pooled = {name: ([], []) for name in cfgs}
     per_round = []
     for _ in range(rounds):
@@ -131,6 +142,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--setups", default="", help="comma-separated subset of the Fig. 8a setups (default all)")
     ap.add_argument("--rounds", type=int, default=1,
                     help="time the Fig. 8a setups in turn, steps/rounds steps each per round (all compiled first)")
+    ap.add_argument("--timing", choices=("chunk", "step"), default="chunk",
+                    help="chunk: the steps of a call scanned in one program, as `mpsjax run` runs them (default); "
+                         "step: one jitted step per call (the timing of this script before 2026-12-24)")
     ap.add_argument("--replot", action="store_true", help="only redraw DIR/multires_perf.png from its JSON")
     ap.add_argument("--set", action="append", default=[], help="KEY=VALUE override applied to every setup")
     args = ap.parse_args(argv)
@@ -140,6 +154,7 @@ def main(argv: list[str] | None = None) -> dict:
         return result
     args.out.mkdir(parents=True, exist_ok=True)
     l0 = _snap(args.l0)
+    chunk = args.steps if args.timing == "chunk" else None
     setups = {"all_coarse": (2 * l0, None), "all_fine": (l0, None), "fine_25pct": (l0, 0.25),
               "fine_50pct": (l0, 0.5), "fine_75pct": (l0, 0.75)}
     if args.setups:
@@ -147,17 +162,17 @@ def main(argv: list[str] | None = None) -> dict:
     result = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
               "cpu_count": __import__("os").cpu_count(), "date": date.today().isoformat(),
               "backend": jax.default_backend(), "steps": args.steps, "dt": args.dt, "l0_fine": l0,
-              "overrides": args.set, "rounds": args.rounds, "setups": {}}
+              "overrides": args.set, "rounds": args.rounds, "timing": args.timing, "setups": {}}
     if args.rounds == 1:
         for name, (spacing, frac) in setups.items():
-            r = time_steps(_config(spacing, frac, args.dt, args.set), args.steps)
+            r = time_steps(_config(spacing, frac, args.dt, args.set), args.steps, chunk)
             result["setups"][name] = r
             print(name, json.dumps(r), flush=True)
             (args.out / "multires_perf.json").write_text(json.dumps(result, indent=2))  # kept if stopped early
     else:
         result["setups"], rounds = time_interleaved(
             {name: _config(spacing, frac, args.dt, args.set) for name, (spacing, frac) in setups.items()},
-            args.steps, args.rounds)
+            args.steps, args.rounds, args.timing == "chunk")
         result["step_s_by_round"] = rounds
         if "all_fine" in setups and "fine_25pct" in setups:
             result["speedup_75pct_coarse_by_round"] = [r["all_fine"] / r["fine_25pct"] for r in rounds]
@@ -165,8 +180,8 @@ def main(argv: list[str] | None = None) -> dict:
             print(name, json.dumps(r), flush=True)
     sweep = []
     for s in [_snap(float(v)) for v in args.sizes.split(",") if v]:
-        fine = time_steps(_config(s, None, args.dt, args.set), args.steps)
-        multi = time_steps(_config(s, 0.25, args.dt, args.set), args.steps)
+        fine = time_steps(_config(s, None, args.dt, args.set), args.steps, chunk)
+        multi = time_steps(_config(s, 0.25, args.dt, args.set), args.steps, chunk)
         sweep.append({"l0": s, "all_fine": fine, "coarse_75pct": multi, "speedup": fine["step_s"] / multi["step_s"]})
         print("size", s, json.dumps(sweep[-1]), flush=True)
     result["size_sweep"] = sweep
