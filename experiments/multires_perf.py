@@ -2,10 +2,11 @@
 
 A tank 120 m long and 10 m high filled to 8 m, at rest. Setups: all coarse (2 l0), all fine (l0), and fine on the
 left 25 / 50 / 75 % of the tank (coarse elsewhere, border map + GMRES). Mean wall time per step over `--steps`
-steps after a warm-up step (compilation), from rest as in the report. Then all fine (CG) against 75 % coarse for
-several sizes. Same solver settings for all (multigrid preconditioner, the default tolerance 1e-4); the multiresolution
-models carry 2 % spare slots (`multires.spare`), since nothing crosses the border here. Writes
-DIR/multires_perf.json and DIR/multires_perf.png.
+steps after a warm-up call (compilation), from rest as in the report, the steps scanned in chunks as `mpsjax run`
+runs them (`--timing step`: one jitted step per call, the way of this script before 2026-12-24). Then all fine
+(CG) against 75 % coarse for several sizes. Same solver settings for all (multigrid preconditioner, the default
+tolerance 1e-4); the multiresolution models carry 2 % spare slots (`multires.spare`), since nothing crosses the
+border here. Writes DIR/multires_perf.json and DIR/multires_perf.png.
 
     python experiments/multires_perf.py --out DIR [--l0 0.0333333] [--sizes 0.1,0.0666667] [--steps 20]
         [--setups all_fine,fine_25pct] [--rounds 4] [--set KEY=VALUE ...]
