@@ -5,7 +5,7 @@ Fig. 8a tank of `experiments/multires_perf.py`, all fine and 75 % coarse, in one
 
 Per setup: one warm-up call of each program, then `--rounds` rounds of `--steps` single-step calls (each waited
 for) and one chunk of `--steps` steps; prints and writes the seconds per step of each (DIR/step_vs_chunk.json).
-A single-step call pays for setting up the program's buffers at every call, a cost that grows with the model.
+A single-step call costs more per step than a chunk, the more the larger the model (why is not profiled).
 """
 
 from __future__ import annotations

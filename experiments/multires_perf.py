@@ -69,7 +69,8 @@ def prepare(cfg, chunk: int | None = None):
     With `chunk` the steps run as `mpsjax run` runs them, `chunk` at a time in one scanned program
     (`step.make_chunk`; advance(k) takes k a multiple of it, one time per chunk); without it one jitted step per
     call, each waited for. A single-step call costs more than a step of a chunk, the more the larger the model
-    (XLA's CPU runtime sets up the program's buffers at every call): 6.3-7.0 s against 3.2-4.3 s per step all
+    (not profiled; the run's high system time points at buffers set up anew at every call): 6.3-7.0 s against
+    3.2-4.3 s per step all
     fine, 3.2-3.6 s against 2.0-2.5 s for 75 % coarse (2026-12-24, 2 cores)."""
     model, state, params = build_model(cfg)
     t0 = time.perf_counter()
