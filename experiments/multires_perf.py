@@ -70,8 +70,7 @@ def prepare(cfg, chunk: int | None = None):
     (`step.make_chunk`; advance(k) takes k a multiple of it, one time per chunk); without it one jitted step per
     call, each waited for. A single-step call costs more than a step of a chunk, the more the larger the model
     (not profiled; the run's high system time points at buffers set up anew at every call): 6.3-7.0 s against
-    3.2-4.3 s per step all
-    fine, 3.2-3.6 s against 2.0-2.5 s for 75 % coarse (2026-12-24, 2 cores)."""
+    3.2-4.3 s per step all fine, 3.2-3.6 s against 2.0-2.5 s for 75 % coarse (2026-12-24, 2 cores)."""
     model, state, params = build_model(cfg)
     t0 = time.perf_counter()
     nbrs = allocate_neighbors(model, state)
