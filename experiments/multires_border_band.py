@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> dict:
         (args.out / "multires_border_band.json").write_text(json.dumps(result, indent=2))
         if args.window:
             _closeup(args.out / "multires_border_closeup.png", [float(v) for v in args.window.split(",")], pos,
-                     act & fluid_slot, fine_slot, nd, table, np.asarray(pairs.factor), idx, n, border, t)
+                     act & fluid_slot, fine_slot, nd, table, np.asarray(pairs.slot_factor()), idx, n, border, t)
     return result
 
 

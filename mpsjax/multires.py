@@ -527,7 +527,7 @@ class BorderMapping:
     def _geometry(self, position: jnp.ndarray, table: MappedTable, idx: jnp.ndarray, fade: jnp.ndarray) -> Pairs:
         """Pair geometry of the rows `idx` (point indices over real, then fictitious particles) with the sites'
         fade as the factor of fictitious slots. Only the map's border rows list fictitious particles, so the
-        factor is 1 elsewhere and only those rows are looked at (a scatter of R rows, not a gather of N)."""
+        factor is 1 elsewhere and is kept for those R rows only (`Pairs.factor_rows`)."""
         n = position.shape[0]
         fpos = 0.5 * (position[table.parents[:, 0]] + position[table.parents[:, 1]])
         points = jnp.concatenate([position, fpos])
@@ -538,8 +538,8 @@ class BorderMapping:
         r = jnp.where(valid, jnp.sqrt(component_sum(xij * xij)), jnp.inf)
         rows = table.border_rows
         site = jnp.concatenate([jnp.ones(n, r.dtype), fade, jnp.ones(1, r.dtype)])  # real, fictitious, padding
-        factor = jnp.ones_like(r).at[rows].set(site[idx[jnp.minimum(rows, n - 1)]], mode="drop")
-        return Pairs(idx=idx, valid=valid, xij=xij, r=r, parents=table.parents, factor=factor)
+        factor = site[idx[jnp.minimum(rows, n - 1)]]
+        return Pairs(idx=idx, valid=valid, xij=xij, r=r, parents=table.parents, factor=factor, factor_rows=rows)
 
     def pairs(self, position: jnp.ndarray, table: MappedTable) -> Pairs:
         """Pair geometry over real and fictitious neighbours (fictitious at the midpoint of their parents)."""

@@ -34,12 +34,26 @@ class Pairs:
     xij: jnp.ndarray  # (d, N, K) r_j - r_i, component-major
     r: jnp.ndarray  # (N, K) |r_j - r_i|
     parents: jnp.ndarray | None = None  # (F, 2) real particles behind each fictitious neighbour (multiresolution)
-    factor: jnp.ndarray | None = None  # (N, K) kernel factor of every slot (fictitious ones fade near real ones)
+    factor: jnp.ndarray | None = None  # (R, K) kernel factor of the slots of rows `factor_rows` (fictitious ones fade
+    factor_rows: jnp.ndarray | None = None  # (R,) near real ones); every other slot's factor is 1. Padded with N.
+    # Without factor_rows, factor is (N, K), one per slot
+
+    def scale(self, a: jnp.ndarray) -> jnp.ndarray:
+        """(N, K) values per slot times the slot factors: a scatter over the R factor rows, so that no (N, K) array
+        of ones is made and read (the factor rows are the few that list fictitious neighbours)."""
+        if self.factor is None:
+            return a
+        if self.factor_rows is None:
+            return a * self.factor
+        return a.at[self.factor_rows].multiply(self.factor, mode="drop")
+
+    def slot_factor(self) -> jnp.ndarray:
+        """(N, K) kernel factor of every slot (1 where there is none), for diagnostics and tests."""
+        return self.scale(jnp.ones_like(self.r))
 
     def weight(self, re) -> jnp.ndarray:
         """Kernel weights w(r_ij) of every slot for radius `re`, times the slot factor where there is one."""
-        w = weight(self.r, re)
-        return w if self.factor is None else w * self.factor
+        return self.scale(weight(self.r, re))
 
     def extend(self, values: jnp.ndarray) -> jnp.ndarray:
         """Values of the real particles followed by those of the fictitious ones: the mean of the two parents

@@ -56,9 +56,7 @@ def pnd_gradient(pairs: Pairs, re: float | jnp.ndarray) -> jnp.ndarray:
     re = jnp.asarray(re)
     re = re[:, None] if re.ndim == 1 else re
     inside = pairs.valid & (pairs.r < re)
-    c = jnp.where(inside, re / jnp.where(inside, pairs.r, 1.0) ** 3, 0.0)
-    if pairs.factor is not None:
-        c = c * pairs.factor
+    c = pairs.scale(jnp.where(inside, re / jnp.where(inside, pairs.r, 1.0) ** 3, 0.0))
     return jnp.sum(c[None] * pairs.xij, axis=2).T
 
 

@@ -158,7 +158,7 @@ def test_a_fine_particle_that_strays_onto_a_fictitious_site_fades_that_fictitiou
     pairs = mapping.pairs(jnp.asarray(moved), table)
     row = np.asarray(pairs.idx[stray])
     r = np.asarray(pairs.r[stray])
-    factor = np.asarray(pairs.factor[stray])
+    factor = np.asarray(pairs.slot_factor()[stray])
     on_site = (row >= len(pos)) & (r < 0.2 * L0)
     assert on_site.sum() == 1 and factor[on_site][0] < 1e-6  # faded out
     far = (row >= len(pos)) & (r > 0.9 * L0) & (r < 2.1 * L0)
@@ -185,7 +185,7 @@ def test_a_stray_between_two_fictitious_sites_takes_the_place_of_one_fictitious_
         moved[stray] = a + frac * (b - a)  # crossed the border onto the segment between the two sites
         t = mapping.update(jnp.asarray(moved), table)
         pairs = mapping.pairs(jnp.asarray(moved), t)
-        idx, factor = np.asarray(pairs.idx), np.asarray(pairs.factor)
+        idx, factor = np.asarray(pairs.idx), np.asarray(pairs.slot_factor())
         n_real = len(pos)
         seen = {}  # one factor per fictitious particle, as any fine row sees it
         for i in range(nf):
