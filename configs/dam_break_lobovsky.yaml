@@ -30,6 +30,7 @@ pressure:
 multigrid:
   refresh: 10                  # steps between rebuilds of the V-cycle's hierarchy
   sweep_table: near            # the V-cycle's sweeps over the near table (PCG's own product is K; 0.9x per step) | full
+  sweep_precision: float32     # the sweeps' near-table entries and sums (half the bytes; the preconditioner only) | float64
   coupled: true                # the residual after the coarse correction in stencil form (one product fewer)
 neighbors:
   backend: strips              # strips (mpsjax column strips) | cells (mpsjax sorted cell list) | jax-md

@@ -20,6 +20,7 @@ pressure:
 multigrid:
   overcorrection: 1.0          # unscaled: 1.5 (the single-resolution default) took 8.8 instead of 8.0 GMRES steps per step in the multiresolution dam break
   sweep_table: near            # the V-cycle's fine-level sweeps over the near table (cheaper; GMRES's own product is K) | full
+  sweep_precision: float32     # the sweeps' near-table entries and sums (half the bytes; the preconditioner only) | float64
 neighbors:
   skin: 0.6                    # l0; the single-resolution default is 0.45, the border-map results used 0.6
 shifting:

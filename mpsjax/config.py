@@ -196,6 +196,10 @@ class MultigridConfig:
                                  "(pairs within max(re_pnd, re_grad, collision distance) + skin: about half the "
                                  "slots, ~3 % of K's off-diagonal weight left out; still SPD for PCG); 'full', K "
                                  "itself. Needs neighbors.near_table (else K)")
+    sweep_precision: str = _spec("float32", choices=("float64", "float32"),
+                                 doc="precision of the near-table sweep operator's entries and products (with "
+                                     "sweep_table 'near'): float32 halves the bytes a sweep reads; the "
+                                     "preconditioner only, the pressure keeps the solver's tolerance")
     coupled: bool = _spec(True, doc="residual after the coarse correction from A P in stencil form (A: the "
                                     "sweeps' operator): one fine-level product fewer per V-cycle, the same cycle "
                                     "to rounding (single resolution; false: from a product)")

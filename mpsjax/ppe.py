@@ -51,21 +51,26 @@ class NearOperator:
     parents: jnp.ndarray | None = None  # (F, 2) of the fictitious neighbours, or None
 
     def matvec(self, x: jnp.ndarray) -> jnp.ndarray:
-        xm = jnp.where(self.unknown, x, 0.0)  # K's columns are the unknowns
+        """K x over the near table; the off-diagonal sum in the precision of `offdiag` (float32 reads half the
+        bytes), the diagonal term in x's."""
+        xm = jnp.where(self.unknown, x, 0.0).astype(self.offdiag.dtype)  # K's columns are the unknowns
         if self.parents is not None:
             xm = jnp.concatenate([xm, 0.5 * (xm[self.parents[:, 0]] + xm[self.parents[:, 1]])])
-        return self.diag * x - jnp.sum(self.offdiag * gather(xm, self.idx), axis=1)
+        return self.diag * x - jnp.sum(self.offdiag * gather(xm, self.idx), axis=1).astype(x.dtype)
 
 
-def near_operator(pairs, w_lap: jnp.ndarray, coef, system: PoissonSystem) -> NearOperator:
+def near_operator(pairs, w_lap: jnp.ndarray, coef, system: PoissonSystem, dtype=None) -> NearOperator:
     """The `NearOperator` of K = `system` from the near pairs and their Laplacian weights (0 at dummies); `coef`
-    is 2d/(lambda0 n0), a number or one per row."""
+    is 2d/(lambda0 n0), a number or one per row. `dtype` (default the weights') is that of the off-diagonal
+    entries and of the products' neighbour sums (`multigrid.sweep_precision`)."""
     coef = jnp.asarray(coef)
     a_w = (coef[:, None] if coef.ndim == 1 else coef) * w_lap
     keep = system.unknown[:, None]
     if pairs.parents is None:  # K's entries: unknown rows and columns (the coupling reads them as they are)
         keep = keep & gather(system.unknown, pairs.idx, fill=False)
     offdiag = jnp.where(keep, a_w, 0.0)
+    if dtype is not None:
+        offdiag = offdiag.astype(dtype)
     return NearOperator(idx=pairs.idx, offdiag=offdiag, diag=system.diag, unknown=system.unknown,
                         parents=pairs.parents)
 

@@ -133,7 +133,9 @@ def _block(system: ppe.PoissonSystem) -> tuple | None:
 
 def _sweep_table(sweeper: ppe.NearOperator | None) -> tuple | None:
     """(idx, offdiag) of the V-cycle's sweep operator for its coupling, None for K's own (no gradient)."""
-    return None if sweeper is None else jax.lax.stop_gradient((sweeper.idx, sweeper.offdiag))
+    if sweeper is None:
+        return None
+    return jax.lax.stop_gradient((sweeper.idx, sweeper.offdiag.astype(sweeper.diag.dtype)))
 
 
 def make_pressure_solve(model: Model) -> Callable:
@@ -202,6 +204,7 @@ def make_substages(model: Model) -> Stages:
     # the V-cycle's sweeps over the near table (`multigrid.sweep_table`): under GMRES any fixed preconditioner,
     # under PCG a symmetric V-cycle of the SPD near-table K
     near_sweeps = model.multigrid is not None and cfg.multigrid.sweep_table == "near"
+    sweep_dtype = jnp.float32 if cfg.multigrid.sweep_precision == "float32" else None
 
     def particle_shift(ps, surface, moving, band, params):
         """Particle shifting (`mpsjax.shifting`), limited to the border band with region 'border'."""
@@ -255,7 +258,8 @@ def make_substages(model: Model) -> Stages:
         carrier_near = None if pn is ps else pn.neighbour_values(carrier, fill=False)
         sweeper = None
         if near_sweeps and pn is not ps:
-            sweeper = ppe.near_operator(pn, jnp.where(carrier_near, pn.weight(re_l), 0.0), rows.lap_coef, system)
+            sweeper = ppe.near_operator(pn, jnp.where(carrier_near, pn.weight(re_l), 0.0), rows.lap_coef, system,
+                                        dtype=sweep_dtype)
         hier, cpl = state.preconditioner, None
         if hier is not None:  # the multigrid hierarchy kept between steps, rebuilt every `refresh` steps
             k = jax.lax.stop_gradient(system)

@@ -147,3 +147,19 @@ def test_fgmres_gradient_through_the_solve_matches_finite_differences(system):
     g = jax.grad(loss)(2.0)
     fd = (loss(2.0 + 1e-3) - loss(2.0 - 1e-3)) / 2e-3
     assert float(g) == pytest.approx(float(fd), rel=1e-6)
+
+
+def test_a_float32_near_operator_reads_float32_entries_and_gives_k_x_to_float32_rounding(system):
+    """`multigrid.sweep_precision: float32`: the sweep operator's entries are float32, its product keeps x's dtype
+    and differs from the float64 product by float32 rounding only (the preconditioner, not K, is rounded)."""
+    system, _ = system
+    unknown = system.unknown
+    offdiag = jnp.where(unknown[:, None], system.offdiag, 0.0)
+    full = ppe.NearOperator(idx=system.idx, offdiag=offdiag, diag=system.diag, unknown=unknown)
+    low = ppe.NearOperator(idx=system.idx, offdiag=offdiag.astype(jnp.float32), diag=system.diag, unknown=unknown)
+    x = jnp.asarray(np.random.default_rng(0).normal(size=unknown.shape), system.diag.dtype)
+    exact, rounded = full.matvec(x), low.matvec(x)
+    assert low.offdiag.dtype == jnp.float32 and rounded.dtype == x.dtype == jnp.float64
+    scale = float(jnp.max(jnp.abs(system.diag * x)))
+    gap = float(jnp.max(jnp.abs(rounded - exact)))
+    assert 0.0 < gap < 1e-5 * scale  # rounded (not the float64 product), within float32 precision
