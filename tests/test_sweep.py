@@ -23,6 +23,9 @@ BASE = {"case": "mini_dam", "particle_spacing": 0.01, "reference_height": 0.24,
         "tank": {"length": 0.4, "height": 0.3}, "fluid": {"blocks": [[0, 0, 0.12, 0.24]]},
         "time": {"dt": 5e-4, "end": 0.25, "output_every": 0.025},
         "pressure": {"tolerance": 1e-8},
+        # float64 sweeps: the iteration counts below are compared to float64 rounding. The float32 sweeps (the
+        # default) round differently under vmap and moved 16 % of the steps' counts by one (CI at d99ea42)
+        "multigrid": {"sweep_precision": "float64"},
         "probes": {"pressure": [{"name": "P", "position": [0.4, 0.01]}]}}
 DTS = [4e-4, 5e-4, 1e-3]  # 4e-4: an output every 62 steps, 625 steps in all (a 5-step last chunk)
 
