@@ -184,7 +184,9 @@ class MultiresConfig:
 class MultigridConfig:
     cell: float = _spec(4.0, lo=1.0, hi=16.0, doc="side of the first-level aggregation cells, in l0")
     sweeps: int = _spec(1, lo=1, hi=8, doc="damped-Jacobi sweeps before and after each coarse correction")
-    omega: float = _spec(0.8, lo=0.0, hi=1.0, lo_open=True, doc="damped-Jacobi weight")
+    omega: float = _spec(1.0, lo=0.0, hi=1.0, lo_open=True,
+                         doc="damped-Jacobi weight (<= 1: Gershgorin bounds D^-1 K by 2 for every K of the method, "
+                             "so the smoother converges and the cycle stays SPD; 1 beat 0.8 by 1-3 solver steps)")
     coarsest: int = _spec(10, lo=1, hi=2000, doc="cells at most on the coarsest level (solved exactly)")
     overcorrection: float = _spec(1.5, lo=0.0, hi=1.99, lo_open=True,
                                   doc="factor on each coarse correction (aggregation under-corrects; < 2 keeps "

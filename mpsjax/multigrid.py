@@ -62,7 +62,7 @@ class MultigridLayout:
 
 
 def make_layout(origin: np.ndarray, box: np.ndarray, l0: float, re_lap: float, cell: float = 4.0,
-                coarsest: int = 10, omega: float = 0.8, sweeps: int = 1, symmetric: bool = True,
+                coarsest: int = 10, omega: float = 1.0, sweeps: int = 1, symmetric: bool = True,
                 coupled: bool = False, overcorrection: float = 1.5) -> MultigridLayout:
     """Grid levels over the box [origin, origin + box]: cells of side `cell` l0, then 2^d aggregation.
 

@@ -102,10 +102,17 @@ jax.tree_util.register_dataclass(MappedTable, data_fields=["idx", "parents", "fi
 
 @jax.jit  # one program where the host calls it (the allocate), not one per operation
 def _box_distances(x: jnp.ndarray, lo: jnp.ndarray, hi: jnp.ndarray):
-    """(distance from outside to the box, distance from inside to its boundary); 0 on the other side."""
-    outside = jnp.sqrt(jnp.sum(jnp.maximum(jnp.maximum(lo - x, x - hi), 0.0) ** 2, axis=1))
-    inside = jnp.maximum(jnp.min(jnp.minimum(x - lo, hi - x), axis=1), 0.0)
-    return outside, inside
+    """(distance from outside to the box, distance from inside to its boundary); 0 on the other side.
+
+    Component by component (explicit adds and minima, as `neighbors.component_sum`): XLA's CPU reduce over the
+    minor axis of size d of an (N, d) array took 10-13 ms per call at 411 345 particles."""
+    cols = [x[:, a] for a in range(x.shape[1])]
+    gap = [jnp.maximum(jnp.maximum(lo[a] - c, c - hi[a]), 0.0) for a, c in enumerate(cols)]
+    room = [jnp.minimum(c - lo[a], hi[a] - c) for a, c in enumerate(cols)]
+    outside, inside = gap[0] * gap[0], room[0]
+    for g, m in zip(gap[1:], room[1:], strict=True):
+        outside, inside = outside + g * g, jnp.minimum(inside, m)
+    return jnp.sqrt(outside), jnp.maximum(inside, 0.0)
 
 
 def _orient(ax, ay, bx, by, cx, cy):
@@ -623,7 +630,7 @@ def convert(mapping: BorderMapping, fluid_slot: np.ndarray, position: jnp.ndarra
     fine = jnp.arange(n) < mapping.n_fine
     fluid = jnp.asarray(fluid_slot)
     dist, depth = _box_distances(position, lo, hi)
-    inside = jnp.all((position > lo) & (position < hi), axis=1)
+    inside = depth > 0  # strictly inside the box (x - lo > 0 exactly where x > lo)
     hyst = 0.5 * lf
     leave = active & fine & fluid & ~inside & (dist > hyst)
     enter = active & ~fine & fluid & inside & (depth > hyst)

@@ -31,11 +31,12 @@ def _dense(fn, n):
     return np.stack([np.asarray(fn(jnp.eye(n)[i])) for i in range(n)], axis=1)
 
 
-@pytest.mark.parametrize(("cell", "over"), [(2.0, 1.5), (4.0, 1.0), (4.0, 1.5), (4.0, 1.9)])
-def test_cycle_is_symmetric_positive_definite(cell, over):
+@pytest.mark.parametrize(("cell", "over", "omega"), [(2.0, 1.5, 1.0), (4.0, 1.0, 1.0), (4.0, 1.5, 0.8),
+                                                     (4.0, 1.5, 1.0), (4.0, 1.9, 1.0)])
+def test_cycle_is_symmetric_positive_definite(cell, over, omega):
     model, pos, k = _system(dict(TANK, particle_spacing=0.02), perturb=0.2)
     lay = multigrid.make_layout(model.search.origin, model.search.box, model.l0, model.c_lap.re, cell=cell,
-                                coarsest=8, overcorrection=over)
+                                coarsest=8, overcorrection=over, omega=omega)
     assert len(lay.levels) >= 2  # the test exercises grid-to-grid coarsening too
     hier = multigrid.build(lay, pos, k.idx, k.offdiag, k.diag, k.unknown)
     cycle = jax.jit(multigrid.make_preconditioner(lay, hier, k.matvec, k.diag, k.unknown))
@@ -189,6 +190,23 @@ def test_cycle_makes_no_fine_product_of_zeros(sweeps, coupled, products):
     z = multigrid.make_preconditioner(lay, hier, counted, k.diag, k.unknown, cpl)(r)
     assert len(calls) == products
     assert bool(jnp.all(jnp.isfinite(z)))
+
+
+def test_undamped_jacobi_sweeps_take_fewer_pcg_iterations_than_damped_ones():
+    """omega = 1 (the default since Performance, change 51) against the 0.8 before it: on the Fig. 8a tank PCG
+    12 -> 10 iterations, GMRES 12 -> 9; the cycle stays SPD at 1 (test_cycle_is_symmetric_positive_definite)."""
+    deep = dict(TANK, tank={"length": 0.8, "height": 0.5}, fluid={"blocks": [[0, 0, 0.8, 0.4]]})
+    model, pos, k = _system(deep, perturb=0.02)
+    f = jnp.where(k.unknown, 1.0 + jax.random.uniform(jax.random.PRNGKey(1), pos[:, 0].shape), 0.0)
+    its = {}
+    for omega in (0.8, 1.0):
+        lay = multigrid.make_layout(model.search.origin, model.search.box, model.l0, model.c_lap.re, omega=omega)
+        hier = multigrid.build(lay, pos, k.idx, k.offdiag, k.diag, k.unknown)
+        pre = multigrid.make_preconditioner(lay, hier, k.matvec, k.diag, k.unknown)
+        _, info = ppe.solve(k, f, jnp.zeros_like(f), 1e-8, 500, pre)
+        assert bool(info.converged)
+        its[omega] = int(info.iterations)
+    assert its[1.0] < its[0.8], its
 
 
 def test_coupling_to_an_aged_hierarchy_forces_a_rebuild():
