@@ -118,22 +118,34 @@ def test_multigrid_pcg_matches_jacobi_in_far_fewer_iterations():
     assert int(info_m.iterations) * 3 <= int(info_j.iterations)
 
 
-def test_overcorrected_cycle_takes_fewer_pcg_iterations_than_the_plain_one():
-    """Piecewise-constant aggregation under-corrects; scaling each coarse correction by 1.5 (the default) speeds
-    PCG up (the 5 mm dam break: 12.3 -> 9.7 iterations per step over its first 0.4 s)."""
+def _deep_pcg_iterations(*layouts: dict) -> list[int]:
+    """PCG iterations to 1e-8 on a deep, slightly perturbed tank, one per V-cycle (`make_layout` keywords)."""
     deep = dict(TANK, tank={"length": 0.8, "height": 0.5}, fluid={"blocks": [[0, 0, 0.8, 0.4]]})
     model, pos, k = _system(deep, perturb=0.02)
     f = jnp.where(k.unknown, 1.0 + jax.random.uniform(jax.random.PRNGKey(1), pos[:, 0].shape), 0.0)
-    its = {}
-    for over in (1.0, 1.5):
-        lay = multigrid.make_layout(model.search.origin, model.search.box, model.l0, model.c_lap.re,
-                                    overcorrection=over)
+    its = []
+    for kw in layouts:
+        lay = multigrid.make_layout(model.search.origin, model.search.box, model.l0, model.c_lap.re, **kw)
         hier = multigrid.build(lay, pos, k.idx, k.offdiag, k.diag, k.unknown)
         pre = multigrid.make_preconditioner(lay, hier, k.matvec, k.diag, k.unknown)
         _, info = ppe.solve(k, f, jnp.zeros_like(f), 1e-8, 500, pre)
         assert bool(info.converged)
-        its[over] = int(info.iterations)
-    assert its[1.5] < its[1.0], its
+        its.append(int(info.iterations))
+    return its
+
+
+def test_overcorrected_cycle_takes_fewer_pcg_iterations_than_the_plain_one():
+    """Piecewise-constant aggregation under-corrects; scaling each coarse correction by 1.5 (the default) speeds
+    PCG up (the 5 mm dam break: 12.3 -> 9.7 iterations per step over its first 0.4 s)."""
+    plain, over = _deep_pcg_iterations({"overcorrection": 1.0}, {"overcorrection": 1.5})
+    assert over < plain, (plain, over)
+
+
+def test_undamped_jacobi_sweeps_take_fewer_pcg_iterations_than_damped_ones():
+    """omega = 1 (the default since Performance, change 51) against the 0.8 before it: on the Fig. 8a tank PCG
+    12 -> 10 iterations, GMRES 12 -> 9; the cycle stays SPD at 1 (test_cycle_is_symmetric_positive_definite)."""
+    damped, undamped = _deep_pcg_iterations({"omega": 0.8}, {"omega": 1.0})
+    assert undamped < damped, (damped, undamped)
 
 
 def test_dam_break_with_multigrid_equals_jacobi_run():
@@ -190,23 +202,6 @@ def test_cycle_makes_no_fine_product_of_zeros(sweeps, coupled, products):
     z = multigrid.make_preconditioner(lay, hier, counted, k.diag, k.unknown, cpl)(r)
     assert len(calls) == products
     assert bool(jnp.all(jnp.isfinite(z)))
-
-
-def test_undamped_jacobi_sweeps_take_fewer_pcg_iterations_than_damped_ones():
-    """omega = 1 (the default since Performance, change 51) against the 0.8 before it: on the Fig. 8a tank PCG
-    12 -> 10 iterations, GMRES 12 -> 9; the cycle stays SPD at 1 (test_cycle_is_symmetric_positive_definite)."""
-    deep = dict(TANK, tank={"length": 0.8, "height": 0.5}, fluid={"blocks": [[0, 0, 0.8, 0.4]]})
-    model, pos, k = _system(deep, perturb=0.02)
-    f = jnp.where(k.unknown, 1.0 + jax.random.uniform(jax.random.PRNGKey(1), pos[:, 0].shape), 0.0)
-    its = {}
-    for omega in (0.8, 1.0):
-        lay = multigrid.make_layout(model.search.origin, model.search.box, model.l0, model.c_lap.re, omega=omega)
-        hier = multigrid.build(lay, pos, k.idx, k.offdiag, k.diag, k.unknown)
-        pre = multigrid.make_preconditioner(lay, hier, k.matvec, k.diag, k.unknown)
-        _, info = ppe.solve(k, f, jnp.zeros_like(f), 1e-8, 500, pre)
-        assert bool(info.converged)
-        its[omega] = int(info.iterations)
-    assert its[1.0] < its[0.8], its
 
 
 def test_coupling_to_an_aged_hierarchy_forces_a_rebuild():
