@@ -851,8 +851,8 @@ def assemble(pairs: Pairs, w_lap: jnp.ndarray, coef: jnp.ndarray, unknown: jnp.n
     idx_r = idx[r]
     fict_r = (idx_r >= n) & pairs.valid[r] & used
     f_r = jnp.clip(idx_r - n, 0, pairs.parents.shape[0] - 1)
-    pa = jnp.minimum(idx, n).at[rows].set(jnp.where(fict_r, pairs.parents[f_r, 0], jnp.minimum(idx_r, n)),
-                                          mode="drop")
+    first = jnp.where(fict_r, pairs.parents[f_r, 0], jnp.minimum(idx_r, n)).astype(idx.dtype)  # parents: int64
+    pa = jnp.minimum(idx, n).at[rows].set(first, mode="drop")
     a_w = coef[:, None] * w_lap
     unk_p = jnp.concatenate([unknown, jnp.zeros(1, bool)])
     off_a = jnp.where(unknown[:, None] & unk_p[pa], a_w, 0.0)
