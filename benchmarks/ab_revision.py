@@ -37,7 +37,7 @@ import jax
 import numpy as np
 
 import mpsjax
-from mpsjax import multigrid
+from mpsjax import hugepages, multigrid
 from mpsjax.config import load_config
 from mpsjax.model import build_model, make_params
 from mpsjax.simulate import allocate_neighbors, run
@@ -203,7 +203,7 @@ def main() -> None:
                     "ppe_iterations_before": float(np.mean(np.asarray(db.ppe_iterations))),
                     "ppe_iterations_after": float(np.mean(np.asarray(da.ppe_iterations)))}
     res = {"date": date.today().isoformat(), "machine": f"{platform.machine()} {platform.processor()}".strip(),
-           "devices": jax.local_device_count(), "cores": os.cpu_count(),
+           "devices": jax.local_device_count(), "cores": os.cpu_count(), "memory": hugepages.describe(),
            "rev": args.rev, "module": args.module, "after_set": args.after_set, "before_attr": args.before_attr,
            "before_model": args.before_model,
            "l0": args.l0,
@@ -218,4 +218,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    from mpsjax.hugepages import restart_with_huge_pages
+
+    restart_with_huge_pages()  # with MPSJAX_HUGE_PAGES=1, as the `mpsjax` command
     main()

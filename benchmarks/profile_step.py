@@ -180,4 +180,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    from mpsjax.hugepages import restart_with_huge_pages
+
+    restart_with_huge_pages()  # with MPSJAX_HUGE_PAGES=1, as the `mpsjax` command
     main()

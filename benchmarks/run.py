@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mpsjax import hugepages
+
 
 def _timeit(fn, *args, repeat: int = 5) -> float:
     """Median wall seconds of fn(*args) (already compiled by a first call)."""
@@ -204,6 +206,7 @@ def main(argv: list[str] | None = None) -> dict:
               f"limit {row['limit_s']:.3g} s, step/limit {row['step_over_limit']:.2f}", flush=True)
         result = {"meta": {"date": date.today().isoformat(), "machine": f"{platform.machine()}, "
                            f"{os.cpu_count()} cores, {platform.processor() or 'cpu'}",
+                           "memory": hugepages.describe(),
                            "overrides": args.set, "command": "python benchmarks/run.py " + " ".join(argv or [])},
                   "sizes": rows, "exponents": {k: _fit(rows, k) for k in FITTED}}
         (out / "benchmark.json").write_text(json.dumps(result, indent=2))  # after every size: partial results kept
@@ -215,4 +218,7 @@ def main(argv: list[str] | None = None) -> dict:
 if __name__ == "__main__":
     import sys
 
+    from mpsjax.hugepages import restart_with_huge_pages
+
+    restart_with_huge_pages()  # with MPSJAX_HUGE_PAGES=1, as the `mpsjax` command
     main(sys.argv[1:])

@@ -31,6 +31,7 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
+from mpsjax import hugepages  # noqa: E402
 from mpsjax.config import load_config  # noqa: E402
 from mpsjax.model import build_model  # noqa: E402
 from mpsjax.simulate import allocate_neighbors  # noqa: E402
@@ -162,6 +163,7 @@ def main(argv: list[str] | None = None) -> dict:
         setups = {k: v for k, v in setups.items() if k in args.setups.split(",")}
     result = {"machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
               "cpu_count": __import__("os").cpu_count(), "date": date.today().isoformat(),
+              "memory": hugepages.describe(),
               "backend": jax.default_backend(), "steps": args.steps, "dt": args.dt, "l0_fine": l0,
               "overrides": args.set, "rounds": args.rounds, "timing": args.timing, "setups": {}}
     if args.rounds == 1:
@@ -237,4 +239,7 @@ def plot(result: dict, path: Path) -> None:
 
 
 if __name__ == "__main__":
+    from mpsjax.hugepages import restart_with_huge_pages
+
+    restart_with_huge_pages()  # with MPSJAX_HUGE_PAGES=1, as the `mpsjax` command
     main()

@@ -289,5 +289,13 @@ def main(argv: list[str] | None = None) -> int:
     return args.func(args)
 
 
+def entry() -> int:
+    """The `mpsjax` command: restarted once with huge pages if MPSJAX_HUGE_PAGES=1 (`mpsjax.hugepages`), then `main`."""
+    from mpsjax.hugepages import restart_with_huge_pages
+
+    restart_with_huge_pages()
+    return main()
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(entry())
