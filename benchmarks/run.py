@@ -218,7 +218,5 @@ def main(argv: list[str] | None = None) -> dict:
 if __name__ == "__main__":
     import sys
 
-    from mpsjax.hugepages import restart_with_huge_pages
-
-    restart_with_huge_pages()  # with MPSJAX_HUGE_PAGES=1, as the `mpsjax` command
+    hugepages.restart_with_huge_pages()  # with MPSJAX_HUGE_PAGES=1, as the `mpsjax` command
     main(sys.argv[1:])

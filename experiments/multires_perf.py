@@ -239,7 +239,5 @@ def plot(result: dict, path: Path) -> None:
 
 
 if __name__ == "__main__":
-    from mpsjax.hugepages import restart_with_huge_pages
-
-    restart_with_huge_pages()  # with MPSJAX_HUGE_PAGES=1, as the `mpsjax` command
+    hugepages.restart_with_huge_pages()  # with MPSJAX_HUGE_PAGES=1, as the `mpsjax` command
     main()

@@ -46,7 +46,7 @@ def _glibc_has_tunable() -> bool:
 
 def wanted(environ: dict | None = None) -> bool:
     """Whether to restart: asked for (MPSJAX_HUGE_PAGES=1), not done yet (the tunable not set), and it can work
-    (Linux, glibc >= 2.35, the kernel in madvise mode; with `always` the buffers have huge pages already)."""
+    (Linux, glibc >= 2.35, the kernel in madvise mode; under `always` it gives large buffers huge pages unasked)."""
     env = os.environ if environ is None else environ
     if env.get(SWITCH, "").strip() != "1" or TUNABLE in env.get("GLIBC_TUNABLES", ""):
         return False
