@@ -6,8 +6,8 @@ compiled program, and glibc returns blocks that large to the kernel when they ar
 them page by page again: 12.4 million page faults and about a minute in the kernel for a 3.5-minute timing of
 the Fig. 8a tanks. With the tunable, malloc asks for 2 MiB pages where the kernel's transparent-huge-page mode is
 `madvise`, the faults fall 28-fold and a step of the 411k- and 877k-particle tanks takes 0.85x as long (single-step
-calls 0.51x). It is not the default because the 5 mm dam break (8 904 particles) ran 1.12x slower with it
-(`benchmarks/results/huge_pages_2026-12-24/runs.md`).
+calls 0.51x; 0.74-0.93x at 48k and 100k). It is not the default because the 5 mm dam break (8 904 particles) ran
+1.12x slower with it (`benchmarks/results/huge_pages_2026-12-24/runs.md`).
 """
 
 from __future__ import annotations
