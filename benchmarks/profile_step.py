@@ -30,6 +30,7 @@ from pathlib import Path
 
 import jax
 
+from mpsjax import hugepages
 from mpsjax.config import load_config
 from mpsjax.model import make_params
 from mpsjax.simulate import allocate_neighbors, run
@@ -156,7 +157,8 @@ def main() -> None:
            by_op.most_common(args.top)]
     lines = [{"where": k, "ms_per_step": v / 1e3 / steps, "share": v / summed} for k, v in
              by_line.most_common(args.top)]
-    out = {"date": date.today().isoformat(), "machine": platform.machine(), "l0": args.l0, "warm_s": args.warm,
+    out = {"date": date.today().isoformat(), "machine": platform.machine(), "memory": hugepages.describe(),
+           "l0": args.l0, "warm_s": args.warm,
            "set": args.set, "n_particles": int(model.n_particles), "steps": steps,
            "chunk_ms_per_step": plain_ms, "profiled_ms_per_step": traced_ms,
            "kernel_ms_per_step": summed / 1e3 / steps, "kernels": len(total),
@@ -180,7 +182,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    from mpsjax.hugepages import restart_with_huge_pages
-
-    restart_with_huge_pages()  # with MPSJAX_HUGE_PAGES=1, as the `mpsjax` command
+    hugepages.restart_with_huge_pages()  # with MPSJAX_HUGE_PAGES=1, as the `mpsjax` command
     main()
