@@ -48,11 +48,29 @@ class _Progress:
             self.bar.stop()
 
 
+def _huge_pages_for(args, cfgs) -> None:
+    """From the `mpsjax` command only (`entry`), never in a caller's process: restart with huge pages where the
+    largest model of `cfgs` has at least `hugepages.AUTO_FROM` slots and MPSJAX_HUGE_PAGES is unset or auto."""
+    if getattr(args, "restart", False):
+        from mpsjax.geometry import estimated_count
+        from mpsjax.hugepages import restart_with_huge_pages
+
+        restart_with_huge_pages(particles=max(estimated_count(c) for c in cfgs))
+
+
+def _say_huge_pages() -> None:
+    from mpsjax.hugepages import SWITCH, describe
+
+    if describe()["malloc_huge_pages"]:
+        print(f"mpsjax: malloc asks for huge pages for XLA's buffers ({SWITCH}=0 turns them off)")
+
+
 def _cmd_run(args) -> int:
     from mpsjax.simulate import SimulationError, _plan, run
 
     try:
         cfg = load_config(args.config, args.set or [])
+        _huge_pages_for(args, [cfg])
     except ConfigError as exc:
         print(f"mpsjax: invalid configuration: {exc}", file=sys.stderr)
         return 2
@@ -60,6 +78,7 @@ def _cmd_run(args) -> int:
     n_total, _ = _plan(cfg)
     print(f"mpsjax: case {cfg.case}, source {cfg.pressure.source}, l0 = {cfg.particle_spacing} m, "
           f"dt = {cfg.time.dt} s, {n_total} steps to t = {cfg.time.end} s, output {out}/result.h5")
+    _say_huge_pages()
     prog = _Progress(n_total, cfg.time.end, enabled=not args.quiet)
     t0 = time.perf_counter()
     try:
@@ -121,6 +140,7 @@ def _cmd_sweep(args) -> int:
         batchable = is_batchable(key, cfgs)
         if args.batched and not batchable:
             raise ConfigError(f"{key}: cannot be batched; only parameters that keep the particle set can")
+        _huge_pages_for(args, cfgs)
         form = resolve_vectorize(args.vectorize, jax.devices(),
                                  multires=batchable and not args.sequential and cfgs[0].multires.enabled)
     except ConfigError as exc:
@@ -133,6 +153,7 @@ def _cmd_sweep(args) -> int:
     n_total = sum(_plan(c)[0] for c in cfgs)
     print(f"mpsjax: sweep of {key} over {', '.join(values)} ({len(values)} members, {n_total} steps in all), "
           f"run {how}; output {out}/summary.csv")
+    _say_huge_pages()
     prog = _Progress(n_total, max(c.time.end for c in cfgs), enabled=not args.quiet)
     t0 = time.perf_counter()
     try:
@@ -174,6 +195,7 @@ def _cmd_calibrate(args) -> int:
             raise ConfigError(f"--init: {args.init} must be positive")
         cfg = load_config(args.config, [*(args.set or []), f"{args.param}={args.init}"])
         data = CpData.from_csv(args.data, window)
+        _huge_pages_for(args, [cfg])
         obj = make_objective(cfg, [args.param], data, args.probe, mode=args.mode, horizon=args.horizon)
     except ConfigError as exc:
         print(f"mpsjax: invalid calibration: {exc}", file=sys.stderr)
@@ -236,7 +258,9 @@ def enable_compile_cache(path: str | None) -> str | None:
     return str(folder)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, restart: bool = False) -> int:
+    """The `mpsjax` command line on `argv` (default sys.argv[1:]); returns the exit status. With `restart` (only
+    from `entry`) a command may replace the process by itself with huge pages for a large model."""
     parser = argparse.ArgumentParser(prog="mpsjax", description="MPS numerical offshore tank in JAX")
     parser.add_argument("--compile-cache", default=None, metavar="DIR",
                         help="folder of compiled programs kept between runs (default $MPSJAX_COMPILE_CACHE, else "
@@ -285,16 +309,18 @@ def main(argv: list[str] | None = None) -> int:
     p_plot.add_argument("--out", default=None, help="folder for the PNGs (default: beside result.h5)")
     p_plot.set_defaults(func=_cmd_plot)
     args = parser.parse_args(argv)
+    args.restart = restart
     enable_compile_cache(args.compile_cache)
     return args.func(args)
 
 
 def entry() -> int:
-    """The `mpsjax` command: restarted once with huge pages if MPSJAX_HUGE_PAGES=1 (`mpsjax.hugepages`), then `main`."""
+    """The `mpsjax` command: restarted once with huge pages at once if MPSJAX_HUGE_PAGES=1, or by `run`, `sweep` and
+    `calibrate` once the case is read if its model is large enough (`mpsjax.hugepages`); then `main`."""
     from mpsjax.hugepages import restart_with_huge_pages
 
     restart_with_huge_pages()
-    return main()
+    return main(restart=True)
 
 
 if __name__ == "__main__":

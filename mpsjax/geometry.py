@@ -114,3 +114,29 @@ def two_resolution_block(length: float, height: float, border: float, l0: float,
         scale = np.where(np.arange(len(pos)) < len(fine), l0, 2 * l0)[:, None]
         pos = pos + rng.uniform(-perturb, perturb, pos.shape) * scale
     return pos, len(fine)
+
+
+def estimated_count(cfg: Config) -> int:
+    """About how long the particle arrays of `cfg`'s model are, from its lattice alone and without building it
+    (for decisions made before a model exists, such as `mpsjax.hugepages`). Exact for one resolution: the fluid
+    cells of `build_tank` plus (nx + 2L)(ny + L) - nx ny wall and dummy cells. With `multires`, fluid cells outside
+    the fine box count a quarter (a coarse particle takes a 2 x 2 block of them), walls as fine ones, and the spare
+    slots of both resolutions are added (`multires.spare`, as `model.initial_spare` sizes them)."""
+    l0 = cfg.particle_spacing
+    nx, ny = _cells(cfg.tank.length, l0, "tank.length"), _cells(cfg.tank.height, l0, "tank.height")
+    layers = cfg.tank.wall_layers + cfg.tank.dummy_layers
+    centre_x, centre_y = (np.arange(nx) + 0.5) * l0, (np.arange(ny) + 0.5) * l0
+
+    def cells(x0, y0, x1, y1):
+        return ((centre_y > y0) & (centre_y < y1))[:, None] & ((centre_x > x0) & (centre_x < x1))[None, :]
+
+    fluid = np.zeros((ny, nx), bool)
+    for block in cfg.fluid.blocks:
+        fluid |= cells(*block)
+    walls = (nx + 2 * layers) * (ny + layers) - nx * ny
+    if not cfg.multires.enabled:
+        return int(fluid.sum()) + walls
+    fine = cells(*cfg.multires.fine_region)
+    n_fine, n_coarse = int(np.sum(fluid & fine)), 0.25 * float(np.sum(fluid & ~fine))
+    spare = cfg.multires.spare * ((n_fine + 4 * n_coarse) + (n_coarse + n_fine / 4))
+    return int(n_fine + n_coarse + spare) + walls

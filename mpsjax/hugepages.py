@@ -1,14 +1,15 @@
-"""Transparent huge pages for XLA's buffers on Linux, on request (MPSJAX_HUGE_PAGES=1): the command-line tools
-then restart themselves once with glibc's `glibc.malloc.hugetlb=1` tunable, which glibc reads only at start.
+"""Transparent huge pages for XLA's buffers on Linux: the `mpsjax` command restarts itself once with glibc's
+`glibc.malloc.hugetlb=1` tunable (glibc reads it only at start) for a model of at least AUTO_FROM particle slots,
+or always with MPSJAX_HUGE_PAGES=1; MPSJAX_HUGE_PAGES=0 turns it off. Scripts restart only on MPSJAX_HUGE_PAGES=1.
 
 XLA's CPU runtime allocates a step's buffers (hundreds of MB at 10^5-10^6 particles) afresh at every call of a
 compiled program, and glibc returns blocks that large to the kernel when they are freed, so every call touches
 them page by page again: 12.4 million page faults and about a minute in the kernel for a 3.5-minute timing of
 the Fig. 8a tanks. With the tunable, malloc asks for 2 MiB pages where the kernel's transparent-huge-page mode is
 `madvise`, the faults fall 28-fold and a step of the 411k- and 877k-particle tanks takes 0.85x as long (single-step
-calls 0.51x; 0.74-0.93x at 48k and 100k). It is not the default because the 5 mm dam break (8 904 particles) ran
-1.12x slower with it (`benchmarks/results/huge_pages_2026-12-24/runs.md`).
-"""
+calls 0.51x; 0.74-0.93x at 48k and 100k). Small models lose: the 5 mm dam break (8 904 particles) ran 1.12x slower
+(`benchmarks/results/huge_pages_2026-12-24/runs.md`); the threshold is measured in
+`benchmarks/results/huge_pages_auto_2026-12-24/runs.md`."""
 
 from __future__ import annotations
 
@@ -18,7 +19,8 @@ import sys
 from pathlib import Path
 
 TUNABLE = "glibc.malloc.hugetlb=1"
-SWITCH = "MPSJAX_HUGE_PAGES"  # 1: restart with huge pages; anything else: never
+SWITCH = "MPSJAX_HUGE_PAGES"  # 1: restart with huge pages; unset or auto: from AUTO_FROM slots; else never
+AUTO_FROM = 30_000  # particle slots from which the mpsjax command asks for huge pages unasked
 THP_MODE = Path("/sys/kernel/mm/transparent_hugepage/enabled")
 
 
@@ -44,11 +46,14 @@ def _glibc_has_tunable() -> bool:
     return (major, minor) >= (2, 35)
 
 
-def wanted(environ: dict | None = None) -> bool:
-    """Whether to restart: asked for (MPSJAX_HUGE_PAGES=1), not done yet (the tunable not set), and it can work
-    (Linux, glibc >= 2.35, the kernel in madvise mode; under `always` it gives large buffers huge pages unasked)."""
+def wanted(environ: dict | None = None, particles: int | None = None) -> bool:
+    """Whether to restart: asked for (MPSJAX_HUGE_PAGES=1) or, with the switch unset or `auto`, a model of at least
+    AUTO_FROM particle slots; not done yet (the tunable not set); and it can work (Linux, glibc >= 2.35, the
+    kernel in madvise mode; under `always` it gives large buffers huge pages unasked). MPSJAX_HUGE_PAGES=0: never."""
     env = os.environ if environ is None else environ
-    if env.get(SWITCH, "").strip() != "1" or TUNABLE in env.get("GLIBC_TUNABLES", ""):
+    switch = env.get(SWITCH, "").strip().lower()
+    asked = switch == "1" or (switch in ("", "auto") and particles is not None and particles >= AUTO_FROM)
+    if not asked or TUNABLE in env.get("GLIBC_TUNABLES", ""):
         return False
     return sys.platform.startswith("linux") and _glibc_has_tunable() and thp_mode() == "madvise"
 
@@ -60,10 +65,11 @@ def restart_environment(environ: dict | None = None) -> dict:
     return env
 
 
-def restart_with_huge_pages() -> None:
-    """Replace this process by the same command with huge pages on where `wanted`; otherwise return. Call it first
-    thing in a script's entry point, before anything worth keeping has been done."""
-    if not wanted():
+def restart_with_huge_pages(particles: int | None = None) -> None:
+    """Replace this process by the same command with huge pages on where `wanted` (for a model of `particles`
+    slots, if given); otherwise return. Call it before anything worth keeping has been done: first thing in a
+    script's entry point, or once the case is read and before it is built (the `mpsjax` command)."""
+    if not wanted(particles=particles):
         return
     argv = list(getattr(sys, "orig_argv", [sys.executable, *sys.argv]))
     sys.stdout.flush()

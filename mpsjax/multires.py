@@ -318,7 +318,8 @@ class BorderMapping:
         (slot,) = jnp.nonzero(flat, size=fict_cap, fill_value=flat.shape[0])
         used = slot < flat.shape[0]
         s = jnp.minimum(slot, flat.shape[0] - 1)
-        parents = jnp.stack([jnp.broadcast_to(i, j.shape).ravel()[s], j.ravel()[s]], axis=1)
+        # in the neighbour tables' integer type (`rows` from jnp.nonzero is int64 under x64)
+        parents = jnp.stack([jnp.broadcast_to(i, j.shape).ravel()[s], j.ravel()[s]], axis=1).astype(coarse_idx.dtype)
         parents = jnp.where(used[:, None], parents, 0)
         return parents, used, band_over | (jnp.sum(flat) > fict_cap)
 
@@ -851,7 +852,7 @@ def assemble(pairs: Pairs, w_lap: jnp.ndarray, coef: jnp.ndarray, unknown: jnp.n
     idx_r = idx[r]
     fict_r = (idx_r >= n) & pairs.valid[r] & used
     f_r = jnp.clip(idx_r - n, 0, pairs.parents.shape[0] - 1)
-    first = jnp.where(fict_r, pairs.parents[f_r, 0], jnp.minimum(idx_r, n)).astype(idx.dtype)  # parents: int64
+    first = jnp.where(fict_r, pairs.parents[f_r, 0], jnp.minimum(idx_r, n))
     pa = jnp.minimum(idx, n).at[rows].set(first, mode="drop")
     a_w = coef[:, None] * w_lap
     unk_p = jnp.concatenate([unknown, jnp.zeros(1, bool)])

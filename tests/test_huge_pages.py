@@ -1,5 +1,5 @@
-"""On request (MPSJAX_HUGE_PAGES=1) the command-line tools restart once with glibc's huge-page tunable
-(`mpsjax.hugepages`)."""
+"""On request (MPSJAX_HUGE_PAGES=1), or for a large model from the `mpsjax` command, the command-line tools restart
+once with glibc's huge-page tunable (`mpsjax.hugepages`)."""
 
 from __future__ import annotations
 
@@ -7,10 +7,14 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from mpsjax import hugepages
+from mpsjax.config import load_config
+from mpsjax.geometry import build_tank, estimated_count
+from mpsjax.model import build_model
 
 PROBE = """
 import json, os, sys
@@ -33,6 +37,24 @@ for _ in range(10):
     ctypes.memset(a, 1, 256 * 2**20)
     libc.free(a)
 print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+# `mpsjax run` of the default case (8 904 slots) from a process that says whether it is the restarted one; the run
+# itself is replaced by a stub that reports it was reached
+CLI_PROBE = """
+import json, os, sys
+import mpsjax.simulate
+from mpsjax import cli, hugepages
+if hugepages.TUNABLE in os.environ.get("GLIBC_TUNABLES", ""):
+    print(json.dumps("restarted"))
+    sys.exit(0)
+hugepages.AUTO_FROM = int(sys.argv[1])
+def stub(*args, **kwargs):
+    print(json.dumps("not restarted"))
+    sys.exit(0)
+mpsjax.simulate.run = stub
+cli.main(["--compile-cache", "none", "run", "--quiet", "--out", sys.argv[2]], restart=sys.argv[3] == "1")
 """
 
 
@@ -59,6 +81,28 @@ def test_no_restart_unless_asked_for_and_not_done_yet(env):
     assert not hugepages.wanted(env)
 
 
+def test_auto_asks_for_huge_pages_from_auto_from_slots_and_the_switch_decides_over_it():
+    able = hugepages.wanted({hugepages.SWITCH: "1"})  # what this machine allows
+    for switch in ({}, {hugepages.SWITCH: "auto"}, {hugepages.SWITCH: " AUTO "}):
+        assert not hugepages.wanted(switch, particles=hugepages.AUTO_FROM - 1)
+        assert not hugepages.wanted(switch)  # no model size: only the switch asks
+        assert hugepages.wanted(switch, particles=hugepages.AUTO_FROM) == able
+    assert not hugepages.wanted({hugepages.SWITCH: "0"}, particles=10 * hugepages.AUTO_FROM)
+    assert hugepages.wanted({hugepages.SWITCH: "1"}, particles=1) == able
+
+
+def test_the_run_command_restarts_for_a_model_above_the_threshold_and_only_from_the_command(tmp_path):
+    def cli(auto_from, restart):
+        out = subprocess.run([sys.executable, "-c", CLI_PROBE, str(auto_from), str(tmp_path / "out"), restart],
+                             env=_clean_env(), capture_output=True, text=True, check=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    able = hugepages.wanted({hugepages.SWITCH: "1"})
+    assert cli(8904, "1") == ("restarted" if able else "not restarted")  # 8 904 slots: at the threshold
+    assert cli(8905, "1") == "not restarted"
+    assert cli(1, "0") == "not restarted"  # cli.main called from another program: never
+
+
 def test_a_script_asked_for_huge_pages_restarts_once_with_its_arguments_where_the_kernel_is_in_madvise_mode():
     on = _clean_env(**{hugepages.SWITCH: "1"})
     got = _probe(on, "--out", "a b")
@@ -78,3 +122,16 @@ def test_huge_pages_cut_the_page_faults_of_a_large_buffer_allocated_again_and_ag
     plain, huge = faults(_clean_env()), faults(_clean_env(GLIBC_TUNABLES=hugepages.TUNABLE))
     assert plain > 500_000  # 4 KiB pages: 65 536 faults per pass
     assert huge < plain / 10, (plain, huge)
+
+
+@pytest.mark.parametrize("sets", [[], ["particle_spacing=0.01"], ["tank.wall_layers=2", "fluid.blocks=[[0.0,0.0,0.6,"
+                                                                   "0.3],[1.0,0.0,1.61,0.1]]"]])
+def test_the_slot_estimate_is_the_length_of_the_built_tank(sets):
+    cfg = load_config(None, sets)
+    assert estimated_count(cfg) == len(build_tank(cfg)[1])
+
+
+def test_the_slot_estimate_of_a_multires_model_is_within_a_tenth_of_its_slots():
+    cfg = load_config(Path(__file__).parents[1] / "configs" / "dam_break_lobovsky_multires.yaml", [])
+    model, state, _ = build_model(cfg)
+    assert abs(estimated_count(cfg) - state.position.shape[0]) < 0.1 * state.position.shape[0]
