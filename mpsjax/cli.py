@@ -48,14 +48,15 @@ class _Progress:
             self.bar.stop()
 
 
-def _huge_pages_for(args, cfgs) -> None:
+def _huge_pages_for(args, cfgs, members: int = 1) -> None:
     """From the `mpsjax` command only (`entry`), never in a caller's process: restart with huge pages where the
-    largest model of `cfgs` has at least `hugepages.AUTO_FROM` slots and MPSJAX_HUGE_PAGES is unset or auto."""
+    largest model of `cfgs`, times the `members` whose buffers live at once (a vmapped sweep), has at least
+    `hugepages.AUTO_FROM` slots and MPSJAX_HUGE_PAGES is unset or auto."""
     if getattr(args, "restart", False):
         from mpsjax.geometry import estimated_count
         from mpsjax.hugepages import restart_with_huge_pages
 
-        restart_with_huge_pages(particles=max(estimated_count(c) for c in cfgs))
+        restart_with_huge_pages(particles=members * max(estimated_count(c) for c in cfgs))
 
 
 def _say_huge_pages() -> None:
@@ -140,7 +141,9 @@ def _cmd_sweep(args) -> int:
         batchable = is_batchable(key, cfgs)
         if args.batched and not batchable:
             raise ConfigError(f"{key}: cannot be batched; only parameters that keep the particle set can")
-        _huge_pages_for(args, cfgs)
+        # a vmapped batch holds every member's buffers at once; `map` (the CPU default) one member's at a time
+        vmapped = batchable and not args.sequential and args.vectorize == "vmap"
+        _huge_pages_for(args, cfgs, members=len(cfgs) if vmapped else 1)
         form = resolve_vectorize(args.vectorize, jax.devices(),
                                  multires=batchable and not args.sequential and cfgs[0].multires.enabled)
     except ConfigError as exc:

@@ -40,11 +40,11 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
 
 
-# `mpsjax run` of the default case (8 904 slots) from a process that says whether it is the restarted one; the run
-# itself is replaced by a stub that reports it was reached
+# an `mpsjax` command line (argv[3:]) on the default case (8 904 slots) from a process that says whether it is the
+# restarted one; the run or sweep itself is replaced by a stub that reports it was reached
 CLI_PROBE = """
 import json, os, sys
-import mpsjax.simulate
+import mpsjax.simulate, mpsjax.sweep
 from mpsjax import cli, hugepages
 if hugepages.TUNABLE in os.environ.get("GLIBC_TUNABLES", ""):
     print(json.dumps("restarted"))
@@ -53,8 +53,8 @@ hugepages.AUTO_FROM = int(sys.argv[1])
 def stub(*args, **kwargs):
     print(json.dumps("not restarted"))
     sys.exit(0)
-mpsjax.simulate.run = stub
-cli.main(["--compile-cache", "none", "run", "--quiet", "--out", sys.argv[2]], restart=sys.argv[3] == "1")
+mpsjax.simulate.run = mpsjax.sweep.sweep = stub
+cli.main(["--compile-cache", "none", *sys.argv[3:]], restart=sys.argv[2] == "1")
 """
 
 
@@ -91,16 +91,28 @@ def test_auto_asks_for_huge_pages_from_auto_from_slots_and_the_switch_decides_ov
     assert hugepages.wanted({hugepages.SWITCH: "1"}, particles=1) == able
 
 
+def _cli(auto_from: int, restart: str, *command: str) -> str:
+    out = subprocess.run([sys.executable, "-c", CLI_PROBE, str(auto_from), restart, *command],
+                         env=_clean_env(), capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def test_the_run_command_restarts_for_a_model_above_the_threshold_and_only_from_the_command(tmp_path):
-    def cli(auto_from, restart):
-        out = subprocess.run([sys.executable, "-c", CLI_PROBE, str(auto_from), str(tmp_path / "out"), restart],
-                             env=_clean_env(), capture_output=True, text=True, check=True)
-        return json.loads(out.stdout.strip().splitlines()[-1])
+    run = ("run", "--quiet", "--out", str(tmp_path / "out"))
+    able = hugepages.wanted({hugepages.SWITCH: "1"})
+    assert _cli(8904, "1", *run) == ("restarted" if able else "not restarted")  # 8 904 slots: at the threshold
+    assert _cli(8905, "1", *run) == "not restarted"
+    assert _cli(1, "0", *run) == "not restarted"  # cli.main called from another program: never
+
+
+def test_a_vmapped_sweep_counts_the_slots_of_all_its_members_and_a_mapped_one_those_of_one(tmp_path):
+    def sweep(form: str) -> str:
+        return _cli(3 * 8904, "1", "sweep", "--quiet", "--param", "time.dt=0.0001,0.0002,0.00025",
+                    "--vectorize", form, "--out", str(tmp_path / form))
 
     able = hugepages.wanted({hugepages.SWITCH: "1"})
-    assert cli(8904, "1") == ("restarted" if able else "not restarted")  # 8 904 slots: at the threshold
-    assert cli(8905, "1") == "not restarted"
-    assert cli(1, "0") == "not restarted"  # cli.main called from another program: never
+    assert sweep("vmap") == ("restarted" if able else "not restarted")  # three members' buffers at once
+    assert sweep("map") == "not restarted"  # one member's at a time
 
 
 def test_a_script_asked_for_huge_pages_restarts_once_with_its_arguments_where_the_kernel_is_in_madvise_mode():
