@@ -264,7 +264,13 @@ def enable_compile_cache(path: str | None) -> str | None:
 def main(argv: list[str] | None = None, restart: bool = False) -> int:
     """The `mpsjax` command line on `argv` (default sys.argv[1:]); returns the exit status. With `restart` (only
     from `entry`) a command may replace the process by itself with huge pages for a large model."""
-    parser = argparse.ArgumentParser(prog="mpsjax", description="MPS numerical offshore tank in JAX")
+    from mpsjax.hugepages import AUTO_FROM, SWITCH
+
+    parser = argparse.ArgumentParser(
+        prog="mpsjax", description="MPS numerical offshore tank in JAX",
+        epilog=f"On Linux, run, sweep and calibrate restart once with huge pages for XLA's buffers when the model has "
+               f"at least {AUTO_FROM} particle slots (faster there, slower below); {SWITCH}=0 turns that off, "
+               f"{SWITCH}=1 forces it.")
     parser.add_argument("--compile-cache", default=None, metavar="DIR",
                         help="folder of compiled programs kept between runs (default $MPSJAX_COMPILE_CACHE, else "
                         f"{DEFAULT_COMPILE_CACHE}; 'none': off)")

@@ -147,3 +147,12 @@ def test_the_slot_estimate_of_a_multires_model_is_within_a_tenth_of_its_slots():
     cfg = load_config(Path(__file__).parents[1] / "configs" / "dam_break_lobovsky_multires.yaml", [])
     model, state, _ = build_model(cfg)
     assert abs(estimated_count(cfg) - state.position.shape[0]) < 0.1 * state.position.shape[0]
+
+
+def test_the_command_help_names_the_threshold_and_the_switch(capsys):
+    from mpsjax import cli
+
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"at least {hugepages.AUTO_FROM} particle slots" in text and f"{hugepages.SWITCH}=0 turns that off" in text
