@@ -20,19 +20,23 @@ def _cells(length: float, l0: float, key: str) -> int:
     return n
 
 
+def _fluid_cells(cfg: Config, l0: float, nx: int, ny: int) -> np.ndarray:
+    """(ny, nx) mask of the lattice cells whose centre lies in a fluid block (edges included, to rounding)."""
+    mask = np.zeros((ny, nx), bool)
+    for x0, y0, x1, y1 in cfg.fluid.blocks:
+        i0, i1 = int(np.ceil(x0 / l0 - 0.5 - 1e-9)), int(np.floor(x1 / l0 - 0.5 + 1e-9))
+        j0, j1 = int(np.ceil(y0 / l0 - 0.5 - 1e-9)), int(np.floor(y1 / l0 - 0.5 + 1e-9))
+        mask[max(j0, 0):max(j1 + 1, 0), max(i0, 0):max(i1 + 1, 0)] = True
+    return mask
+
+
 def build_tank(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
     """Positions (N, 2) and kinds (N,) of fluid, wall and dummy particles; fluid first, then walls."""
     l0 = cfg.particle_spacing
     nx = _cells(cfg.tank.length, l0, "tank.length")
     ny = _cells(cfg.tank.height, l0, "tank.height")
     layers = cfg.tank.wall_layers + cfg.tank.dummy_layers
-    fluid = set()
-    for x0, y0, x1, y1 in cfg.fluid.blocks:
-        i0, i1 = int(np.ceil(x0 / l0 - 0.5 - 1e-9)), int(np.floor(x1 / l0 - 0.5 + 1e-9))
-        j0, j1 = int(np.ceil(y0 / l0 - 0.5 - 1e-9)), int(np.floor(y1 / l0 - 0.5 + 1e-9))
-        fluid.update((i, j) for i in range(max(i0, 0), min(i1, nx - 1) + 1)
-                     for j in range(max(j0, 0), min(j1, ny - 1) + 1))
-    fluid_ij = np.array(sorted(fluid, key=lambda ij: (ij[1], ij[0])), dtype=np.int64).reshape(-1, 2)
+    fluid_ij = np.argwhere(_fluid_cells(cfg, l0, nx, ny))[:, ::-1]  # (i, j), row by row
     wall_ij, wall_layer = [], []
     for j in range(-layers, ny):
         for i in range(-layers, nx + layers):
@@ -125,18 +129,13 @@ def estimated_count(cfg: Config) -> int:
     l0 = cfg.particle_spacing
     nx, ny = _cells(cfg.tank.length, l0, "tank.length"), _cells(cfg.tank.height, l0, "tank.height")
     layers = cfg.tank.wall_layers + cfg.tank.dummy_layers
-    centre_x, centre_y = (np.arange(nx) + 0.5) * l0, (np.arange(ny) + 0.5) * l0
-
-    def cells(x0, y0, x1, y1):
-        return ((centre_y > y0) & (centre_y < y1))[:, None] & ((centre_x > x0) & (centre_x < x1))[None, :]
-
-    fluid = np.zeros((ny, nx), bool)
-    for block in cfg.fluid.blocks:
-        fluid |= cells(*block)
+    fluid = _fluid_cells(cfg, l0, nx, ny)
     walls = (nx + 2 * layers) * (ny + layers) - nx * ny
     if not cfg.multires.enabled:
         return int(fluid.sum()) + walls
-    fine = cells(*cfg.multires.fine_region)
+    centre_x, centre_y = (np.arange(nx) + 0.5) * l0, (np.arange(ny) + 0.5) * l0
+    x0, y0, x1, y1 = cfg.multires.fine_region
+    fine = ((centre_y > y0) & (centre_y < y1))[:, None] & ((centre_x > x0) & (centre_x < x1))[None, :]
     n_fine, n_coarse = int(np.sum(fluid & fine)), 0.25 * float(np.sum(fluid & ~fine))
     spare = cfg.multires.spare * ((n_fine + 4 * n_coarse) + (n_coarse + n_fine / 4))
     return int(n_fine + n_coarse + spare) + walls

@@ -137,7 +137,8 @@ def test_huge_pages_cut_the_page_faults_of_a_large_buffer_allocated_again_and_ag
 
 
 @pytest.mark.parametrize("sets", [[], ["particle_spacing=0.01"], ["tank.wall_layers=2", "fluid.blocks=[[0.0,0.0,0.6,"
-                                                                   "0.3],[1.0,0.0,1.61,0.1]]"]])
+                                                                   "0.3],[1.0,0.0,1.61,0.1]]"],
+                                  ["fluid.blocks=[[0.0025,0.0025,0.6025,0.3025]]"]])  # block edges on cell centres
 def test_the_slot_estimate_is_the_length_of_the_built_tank(sets):
     cfg = load_config(None, sets)
     assert estimated_count(cfg) == len(build_tank(cfg)[1])
