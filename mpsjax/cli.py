@@ -52,7 +52,7 @@ def _huge_pages_for(args, cfgs, members: int = 1) -> None:
     """From the `mpsjax` command only (`entry`), never in a caller's process: restart with huge pages where the
     largest model of `cfgs`, times the `members` whose buffers live at once (a vmapped sweep), has at least
     `hugepages.AUTO_FROM` slots and MPSJAX_HUGE_PAGES is unset or auto."""
-    if getattr(args, "restart", False):
+    if args.restart:
         from mpsjax.geometry import estimated_count
         from mpsjax.hugepages import restart_with_huge_pages
 
@@ -141,16 +141,14 @@ def _cmd_sweep(args) -> int:
         batchable = is_batchable(key, cfgs)
         if args.batched and not batchable:
             raise ConfigError(f"{key}: cannot be batched; only parameters that keep the particle set can")
+        batched = batchable and not args.sequential
         # a vmapped batch holds every member's buffers at once; `map` (the CPU default) one member's at a time
-        vmapped = batchable and not args.sequential and args.vectorize == "vmap"
-        _huge_pages_for(args, cfgs, members=len(cfgs) if vmapped else 1)
-        form = resolve_vectorize(args.vectorize, jax.devices(),
-                                 multires=batchable and not args.sequential and cfgs[0].multires.enabled)
+        _huge_pages_for(args, cfgs, members=len(cfgs) if batched and args.vectorize == "vmap" else 1)
+        form = resolve_vectorize(args.vectorize, jax.devices(), multires=batched and cfgs[0].multires.enabled)
     except ConfigError as exc:
         print(f"mpsjax: invalid sweep: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else Path("out") / f"{cfgs[0].case}_sweep"
-    batched = batchable and not args.sequential
     how = (f"as one batched ({form}) computation" if batched else
            "one after another (" + ("--sequential" if batchable else f"{key} changes the model") + ")")
     n_total = sum(_plan(c)[0] for c in cfgs)
