@@ -142,9 +142,10 @@ def _cmd_sweep(args) -> int:
         if args.batched and not batchable:
             raise ConfigError(f"{key}: cannot be batched; only parameters that keep the particle set can")
         batched = batchable and not args.sequential
-        # a vmapped batch holds every member's buffers at once; `map` (the CPU default) one member's at a time
-        _huge_pages_for(args, cfgs, members=len(cfgs) if batched and args.vectorize == "vmap" else 1)
-        form = resolve_vectorize(args.vectorize, jax.devices(), multires=batched and cfgs[0].multires.enabled)
+        form = resolve_vectorize(args.vectorize, jax.devices())
+        # a vmapped batch holds every member's buffers at once (`auto` is vmap over several devices); `map` (the
+        # single-CPU default) one member's at a time
+        _huge_pages_for(args, cfgs, members=len(cfgs) if batched and form == "vmap" else 1)
     except ConfigError as exc:
         print(f"mpsjax: invalid sweep: {exc}", file=sys.stderr)
         return 2

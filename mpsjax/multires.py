@@ -505,8 +505,16 @@ class BorderMapping:
         s = jnp.clip((jnp.maximum(outside, inside) / (2 * self.l_fine) - width), 0.0, 1.0)
         return 1.0 - s * s * (3.0 - 2.0 * s)
 
-    def update_batch(self, position, table, active):
-        raise NotImplementedError("multires: batched sweeps over a multiresolution model are not supported yet")
+    def update_batch(self, position: jnp.ndarray, table: MappedTable, members: jnp.ndarray,
+                     active: jnp.ndarray) -> MappedTable:
+        """Update a batch of maps (leading axis), each member deciding for itself as `update` does (`active`: (B, N)
+        slots in use). A `lax.map` over members, not a `vmap`, under which the rebuild's `cond` would become a
+        select that rebuilds every map at every step; frozen members (`members` false) keep theirs."""
+        def one(args):
+            x, t, run, act = args
+            return jax.lax.cond(run, lambda m: self.update(x, m, act), lambda m: m, t)
+
+        return jax.lax.map(one, (position, table, members, active))
 
     def _site_fade(self, position: jnp.ndarray, table: MappedTable) -> jnp.ndarray:
         """(F,) kernel factor of every fictitious site: it fades out as real fine particles take its place.

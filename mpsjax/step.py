@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -351,43 +352,56 @@ def make_step(model: Model) -> Callable:
 
     A multiresolution model changes the resolution of the fluid particles that crossed the border right after
     the predictor (at r*, `multires.convert`), then updates its border map there and, when the map was rebuilt,
-    evaluates n^t through the new map at r^t = r* - dt u* (converted particles included), so the PND source and the
-    PPE see the same map. The jump that makes in n^t at fixed positions is a change of the measurement, not a
-    compression: it is held in the map (`pnd_offset`) and let into the source as exp(-t/T), T = blend x 2 l0/c_s,
-    so a representative or triangle that flips does not kick the pressure field in one step.
+    evaluates n^t through the new map (`_make_remap`), so the PND source and the PPE see the same map.
     """
     predict, project = make_stages(model)
     search = model.search
-    re_n = row_constants(model).re_pnd
-    blend = model.cfg.multires.blend if model.multires else 0.0
+    remap = _make_remap(model) if model.multires else None
 
     def step(state: ParticleState, nbrs, params: Params):
         pred = predict(state, nbrs, params)
         if model.multires:
             pred, state, count, short = _convert(model, pred, state, nbrs)
-            old = nbrs
-            nbrs = search.update(jax.lax.stop_gradient(pred.r_star), nbrs, state.active)
-            if pred.n_t is not None:  # n^t through the map the PPE uses: a map change is no phantom compression
-                def through_new_map(p):
-                    r_t = p.r_star - params.dt * jnp.where((model.kind == FLUID)[:, None], p.u_star, 0.0)
-                    n_new = number_density(search.pairs(r_t, nbrs).weight(re_n))
-                    return dataclasses.replace(p, n_t=n_new), n_new - p.n_t
-
-                rebuilt = jnp.any(nbrs.reference_position != old.reference_position)  # else n^t is already so
-                pred, jump = jax.lax.cond(rebuilt, through_new_map, lambda p: (p, jnp.zeros_like(p.n_t)), pred)
-                if blend:  # the jump a rebuild makes in n^t (so in n0 - n^t) enters the source over T
-                    decay = jnp.exp(-params.dt * params.c_s / (blend * 2.0 * model.l0))
-                    offset = jnp.where(state.active, nbrs.pnd_offset * decay + jump, 0.0)
-                    nbrs = nbrs.set(pnd_offset=offset)
-                    pred = dataclasses.replace(pred, n_t=pred.n_t - offset)
+            new_nbrs = search.update(jax.lax.stop_gradient(pred.r_star), nbrs, state.active)
+            pred, new_nbrs = remap(pred, state, nbrs, new_nbrs, params)
         else:
-            nbrs = search.update(jax.lax.stop_gradient(pred.r_star), nbrs)  # a constant of derivatives
-        new, diag = project(state, pred, nbrs, params)
+            new_nbrs = search.update(jax.lax.stop_gradient(pred.r_star), nbrs)  # a constant of derivatives
+        new, diag = project(state, pred, new_nbrs, params)
         if model.multires:
             diag = dataclasses.replace(diag, converted=count, out_of_slots=short)
-        return new, nbrs, diag
+        return new, new_nbrs, diag
 
     return step
+
+
+def _make_remap(model: Model) -> Callable:
+    """(pred, state, old map, new map, params) -> (pred, new map): with a rebuilt map, n^t through it at
+    r^t = r* - dt u* (converted particles included). The jump that makes in n^t at fixed positions is a change of the
+    measurement, not a compression: it is held in the map (`pnd_offset`) and let into the source as exp(-t/T),
+    T = blend x 2 l0/c_s, so a representative or triangle that flips does not kick the pressure field in one step."""
+    search = model.search
+    re_n = row_constants(model).re_pnd
+    blend = model.cfg.multires.blend
+
+    def remap(pred: Prediction, state: ParticleState, old, nbrs, params: Params):
+        if pred.n_t is None:
+            return pred, nbrs
+
+        def through_new_map(p):
+            r_t = p.r_star - params.dt * jnp.where((model.kind == FLUID)[:, None], p.u_star, 0.0)
+            n_new = number_density(search.pairs(r_t, nbrs).weight(re_n))
+            return dataclasses.replace(p, n_t=n_new), n_new - p.n_t
+
+        rebuilt = jnp.any(nbrs.reference_position != old.reference_position)  # else n^t is already so
+        pred, jump = jax.lax.cond(rebuilt, through_new_map, lambda p: (p, jnp.zeros_like(p.n_t)), pred)
+        if blend:  # the jump a rebuild makes in n^t (so in n0 - n^t) enters the source over T
+            decay = jnp.exp(-params.dt * params.c_s / (blend * 2.0 * model.l0))
+            offset = jnp.where(state.active, nbrs.pnd_offset * decay + jump, 0.0)
+            nbrs = nbrs.set(pnd_offset=offset)
+            pred = dataclasses.replace(pred, n_t=pred.n_t - offset)
+        return pred, nbrs
+
+    return remap
 
 
 def _convert(model: Model, pred: Prediction, state: ParticleState, nbrs=None):
@@ -406,16 +420,27 @@ def make_batched_step(model: Model) -> Callable:
     """One step of a batch of members (leading axis), each with its own state, table and params.
 
     `active` (B,) bool freezes members that have no step left in this chunk. The neighbour decision is taken
-    once for the batch (`NeighborSearch.update_batch`): under a plain `vmap` jax-md's per-member `cond` turns
-    into a select that rebuilds every table at every step.
+    once for the batch (`NeighborSearch.update_batch`, `BorderMapping.update_batch`): under a plain `vmap` a
+    per-member `cond` turns into a select that rebuilds every table at every step. A multiresolution batch
+    converts and remaps as `make_step` does, member by member under `vmap` (the remap's branch then evaluates n^t
+    through the new map at every step, its result kept only where the map was rebuilt).
     """
     predict, project = make_stages(model)
     search = model.search
+    remap = _make_remap(model) if model.multires else None
 
     def step(states: ParticleState, nbrs, params: Params, active: jnp.ndarray):
         pred = jax.vmap(predict)(states, nbrs, params)
-        new_nbrs = search.update_batch(jax.lax.stop_gradient(pred.r_star), nbrs, active)
-        new, diag = jax.vmap(project)(states, pred, new_nbrs, params)
+        moved = states
+        if model.multires:
+            pred, moved, count, short = jax.vmap(partial(_convert, model))(pred, states, nbrs)
+            new_nbrs = search.update_batch(jax.lax.stop_gradient(pred.r_star), nbrs, active, moved.active)
+            pred, new_nbrs = jax.vmap(remap)(pred, moved, nbrs, new_nbrs, params)
+        else:
+            new_nbrs = search.update_batch(jax.lax.stop_gradient(pred.r_star), nbrs, active)
+        new, diag = jax.vmap(project)(moved, pred, new_nbrs, params)
+        if model.multires:
+            diag = dataclasses.replace(diag, converted=count, out_of_slots=short)
 
         def keep(a, b):
             return jnp.where(active.reshape(active.shape + (1,) * (a.ndim - 1)), a, b)

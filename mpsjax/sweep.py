@@ -136,7 +136,7 @@ def sweep(base: Config | str | Path | dict | None, key: str, values: Sequence, *
     members = [SweepMember(value=v, cfg=c) for v, c in zip(values, cfgs, strict=True)]
     dirs = [None if out is None else out / f"{i:02d}_{key}={v}" for i, v in enumerate(values)]
     devices = list(jax.devices() if devices is None else devices)
-    form = resolve_vectorize(vectorize, devices, multires=mode == "batched" and cfgs[0].multires.enabled)
+    form = resolve_vectorize(vectorize, devices)
     t0 = _time.perf_counter()
     if mode == "batched":
         reallocations = _run_batched(members, key, dirs, progress, devices, extra_capacity, form)
@@ -155,16 +155,11 @@ def sweep(base: Config | str | Path | dict | None, key: str, values: Sequence, *
                        vectorize=form if mode == "batched" else "")
 
 
-def resolve_vectorize(vectorize: str, devices: Sequence, multires: bool = False) -> str:
+def resolve_vectorize(vectorize: str, devices: Sequence) -> str:
     """The batched form for `devices`: `auto` is `map` on a single CPU device, else `vmap`; `map` needs one device.
-    A multiresolution model has only the `map` form (its border map has no batched update yet)."""
+    A multiresolution model takes either form, as a single-resolution one does."""
     if vectorize not in VECTORIZE:
         raise ConfigError(f"vectorize: must be one of {', '.join(VECTORIZE)}, got {vectorize!r}")
-    if multires and (vectorize == "vmap" or len(devices) > 1):
-        raise ConfigError(f"vectorize: a batched sweep of a multiresolution model (multires.enabled) runs as 'map' "
-                          f"on one device only; got {vectorize!r} over {len(devices)} device(s)")
-    if multires:
-        return "map"
     if vectorize == "auto":
         return "map" if len(devices) == 1 and devices[0].platform == "cpu" else "vmap"
     if vectorize == "map" and len(devices) > 1:

@@ -91,9 +91,9 @@ def test_auto_asks_for_huge_pages_from_auto_from_slots_and_the_switch_decides_ov
     assert hugepages.wanted({hugepages.SWITCH: "1"}, particles=1) == able
 
 
-def _cli(auto_from: int, restart: str, *command: str) -> str:
+def _cli(auto_from: int, restart: str, *command: str, env: dict | None = None) -> str:
     out = subprocess.run([sys.executable, "-c", CLI_PROBE, str(auto_from), restart, *command],
-                         env=_clean_env(), capture_output=True, text=True, check=True)
+                         env=_clean_env(**(env or {})), capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -106,13 +106,16 @@ def test_the_run_command_restarts_for_a_model_above_the_threshold_and_only_from_
 
 
 def test_a_vmapped_sweep_counts_the_slots_of_all_its_members_and_a_mapped_one_those_of_one(tmp_path):
-    def sweep(form: str) -> str:
+    def sweep(form: str, devices: int = 1) -> str:
         return _cli(3 * 8904, "1", "sweep", "--quiet", "--param", "time.dt=0.0001,0.0002,0.00025",
-                    "--vectorize", form, "--out", str(tmp_path / form))
+                    "--vectorize", form, "--out", str(tmp_path / form),
+                    env={"XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"})
 
     able = hugepages.wanted({hugepages.SWITCH: "1"})
     assert sweep("vmap") == ("restarted" if able else "not restarted")  # three members' buffers at once
     assert sweep("map") == "not restarted"  # one member's at a time
+    assert sweep("auto") == "not restarted"  # auto on one CPU device: map
+    assert sweep("auto", devices=2) == ("restarted" if able else "not restarted")  # auto over two: vmap
 
 
 def test_a_script_asked_for_huge_pages_restarts_once_with_its_arguments_where_the_kernel_is_in_madvise_mode():

@@ -111,14 +111,20 @@ def test_a_small_dam_break_flows_across_the_border_conserving_fluid_volume_and_g
 
 
 def test_a_batched_multires_sweep_grows_its_spare_slots_and_matches_single_runs(tmp_path):
+    """In the `vmap` form (the form of GPUs and several devices; its border maps are updated member by member,
+    `BorderMapping.update_batch`), with conversions and one growth of the spare slots. The growth is the same host
+    code in the `map` form, whose multiresolution chunk `tests/test_sweep.py` checks against single runs. The
+    members' densities are 1e-10 apart, so one single run is the reference of both."""
     over = DAM_BREAK + ["time.end=0.1"]  # one growth, in the second chunk
     densities = [1000.0, 1000.0 * (1 + 1e-10)]
-    res = sweep(load_config(None, over), "fluid.density", densities, out_dir=tmp_path / "sweep")
-    assert res.mode == "batched" and [m.status for m in res.members] == ["completed"] * 2
     start, _, _ = build_model(load_config(None, over))
-    assert res.members[0].n_particles > start.n_particles  # grown
-    for m, rho in zip(res.members, densities, strict=True):
-        single = simulate.run(load_config(None, over + [f"fluid.density={rho}"]))
-        assert single.slot_growths >= 1
+    single = simulate.run(load_config(None, over + ["fluid.density=1000.0"]))
+    assert single.slot_growths >= 1 and single.diagnostics["converted"].sum() > 0  # coarse particles split
+    res = sweep(load_config(None, over), "fluid.density", densities, out_dir=tmp_path / "sweep", vectorize="vmap")
+    assert res.mode == "batched" and res.vectorize == "vmap"
+    assert [m.status for m in res.members] == ["completed"] * 2
+    for m in res.members:
+        assert m.n_particles == single.model.n_particles > start.n_particles  # grown
         np.testing.assert_array_equal(m.diagnostics["converted"], single.diagnostics["converted"])
+        np.testing.assert_array_equal(m.diagnostics["ppe_iterations"], single.diagnostics["ppe_iterations"])
         np.testing.assert_allclose(m.diagnostics["max_speed"], single.diagnostics["max_speed"], rtol=1e-9, atol=1e-12)

@@ -77,14 +77,15 @@ def test_auto_form_is_map_on_one_cpu_device_and_vmap_otherwise():
         resolve_vectorize("pmap", [cpu])
 
 
-def test_a_multires_sweep_is_refused_the_vmap_form_before_any_compute_and_auto_picks_map():
-    # the border map has no batched update: before, a GPU's `auto` (vmap) failed while tracing the first chunk
+def test_the_batched_form_is_map_on_one_cpu_device_and_vmap_otherwise():
     cpu, gpu = SimpleNamespace(platform="cpu"), SimpleNamespace(platform="gpu")
-    assert resolve_vectorize("auto", [gpu], multires=True) == "map"
-    assert resolve_vectorize("map", [cpu], multires=True) == "map"
-    for form, devices in (("vmap", [cpu]), ("auto", [cpu, cpu])):
-        with pytest.raises(ConfigError, match="multiresolution model .* 'map' on one device"):
-            resolve_vectorize(form, devices, multires=True)
+    assert resolve_vectorize("auto", [cpu]) == "map"
+    assert resolve_vectorize("auto", [gpu]) == "vmap" and resolve_vectorize("auto", [cpu, cpu]) == "vmap"
+    assert resolve_vectorize("vmap", [cpu]) == "vmap"
+    with pytest.raises(ConfigError, match="'map' runs the members on one device"):
+        resolve_vectorize("map", [cpu, cpu])
+    with pytest.raises(ConfigError, match="vectorize: must be one of auto, vmap, map"):
+        resolve_vectorize("pmap", [cpu])
 
 
 def test_summary_has_one_row_per_member_with_scores(dt_sweep):
