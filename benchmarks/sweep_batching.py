@@ -4,6 +4,10 @@
 
     python benchmarks/sweep_batching.py --out benchmarks/results
     python benchmarks/sweep_batching.py --case lobovsky --l0 0.01 --end 0.1 --out benchmarks/results
+    python benchmarks/sweep_batching.py --case lobovsky_multires --l0 0.005 --end 0.5 --keys pressure.c_s
+
+`lobovsky_multires` is configs/dam_break_lobovsky_multires.yaml (fine region at the impact wall) at fine spacing
+`--l0`; its coarse lattice tiles the tank and the column only at 5 mm (2 l0 must divide 1.61, 0.6 and 0.3 m).
 
 Writes DIR/sweep_batching_<case>.json with the wall times, the ratios batched/sequential and the largest probe
 difference of each form from the runs one by one.
@@ -29,19 +33,21 @@ MINI = {"case": "mini_dam", "particle_spacing": 0.01, "reference_height": 0.24,
         "tank": {"length": 0.4, "height": 0.3}, "fluid": {"blocks": [[0, 0, 0.12, 0.24]]},
         "time": {"dt": 5e-4, "end": 0.25, "output_every": 0.025},
         "probes": {"pressure": [{"name": "P1", "position": [0.4, 0.01]}]}}
+CASES = {"lobovsky": None, "lobovsky_multires": Path(__file__).resolve().parents[1] / "configs"
+         / "dam_break_lobovsky_multires.yaml"}
 SWEEPS = {"time.dt": ["2.5e-4", "4e-4", "5e-4", "1e-3"], "pressure.c_s": ["1.5", "2", "2.5", "3"]}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--case", choices=["mini", "lobovsky"], default="mini")
+    ap.add_argument("--case", choices=["mini", *CASES], default="mini")
     ap.add_argument("--l0", type=float, default=0.01)
     ap.add_argument("--end", type=float, default=None)
     ap.add_argument("--keys", default=",".join(SWEEPS), help="comma-separated swept keys")
     ap.add_argument("--forms", default="map,vmap", help="batched forms to time (sweep's `vectorize`)")
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
-    base = MINI if args.case == "mini" else None
+    base = MINI if args.case == "mini" else CASES[args.case]
     over = [] if args.case == "mini" else [f"particle_spacing={args.l0}"]
     if args.end is not None:
         over.append(f"time.end={args.end}")
