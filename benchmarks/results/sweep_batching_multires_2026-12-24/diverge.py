@@ -1,9 +1,18 @@
-import json, numpy as np, jax
+"""A 2-member `map` sweep of the multiresolution dam break against the single run at c_s = 2: where they part
+(runs.md beside this file). Run from the repository root."""
+
+import json
+
+import jax
+import numpy as np
+
 jax.config.update("jax_enable_x64", True)
-from mpsjax.config import load_config
-from mpsjax.simulate import run
-from mpsjax.sweep import sweep
-path = "/work/main/configs/dam_break_lobovsky_multires.yaml"
+
+from mpsjax.config import load_config  # noqa: E402
+from mpsjax.simulate import run  # noqa: E402
+from mpsjax.sweep import sweep  # noqa: E402
+
+path = "configs/dam_break_lobovsky_multires.yaml"
 over = ["time.end=0.5"]
 res = sweep(path, "pressure.c_s", ["2", "2.5"], overrides=over, vectorize="map")
 single = run(load_config(path, over + ["pressure.c_s=2"]))
