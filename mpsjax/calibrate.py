@@ -141,45 +141,73 @@ class Objective:
                   "unconverged": jnp.sum(unconverged), "escaped": jnp.sum(escaped)}
         return probes.reshape(-1, probes.shape[-1]), health
 
-    def _loss_of_series(self, series: jnp.ndarray, params: Params):
-        """Loss of one probe's pressure series (one value per step from step 1), and (t, Cp) of the series."""
+    def _loss_of_series(self, series: jnp.ndarray, params: Params, tau: jnp.ndarray, cp_data: jnp.ndarray):
+        """Loss of one probe's pressure series (one value per step from step 1) against data (tau, cp_data), and
+        (t, Cp) of the series."""
         cfg = self.model.cfg
         scale = 1.0 / (params.density * params.gravity * cfg.reference_height)
         t = params.dt * jnp.arange(1, series.shape[0] + 1)
-        t_data = jnp.asarray(self.data.tau) / jnp.sqrt(params.gravity / cfg.reference_height)
+        t_data = tau / jnp.sqrt(params.gravity / cfg.reference_height)
         cp = jnp.interp(t_data, t, series * scale)
-        return jnp.mean((cp - jnp.asarray(self.data.cp)) ** 2), (t, series * scale)
+        return jnp.mean((cp - cp_data) ** 2), (t, series * scale)
 
-    def _loss_of_params(self, params: Params):
-        probes, health = self._rollout(params)
-        i = self.model.probes.names.index(self.probe)
-        loss, (t, cp) = self._loss_of_series(probes[:, i], params)
-        return loss, (health, t, cp)
+    def _data(self) -> tuple[jnp.ndarray, jnp.ndarray]:
+        return jnp.asarray(self.data.tau), jnp.asarray(self.data.cp)
 
     def _compiled(self, kind: str) -> Callable:
+        """The jitted rollout: "value" gives the probe series, the forward-mode "grad" also their tangents. Neither
+        sees the data (the loss is a small program of its own), so one compile serves every data set and probe of
+        the case over the same number of steps (a twin experiment, a second sensor). Reverse mode needs the
+        loss inside: it takes the data as arguments."""
         if kind not in self._fns:
-            def loss(values):
-                return self._loss_of_params(self.params(values))
+            def rollout(values):
+                return self._rollout(self.params(values))
 
             if kind == "value":
-                fn = loss
+                fn = rollout
             elif self.mode == "forward":
                 def fn(values):
                     basis = jnp.eye(values.shape[0], dtype=values.dtype)
-                    val, tangent, aux = jax.vmap(lambda e: jax.jvp(loss, (values,), (e,), has_aux=True),
-                                                 out_axes=(None, 0, None))(basis)
-                    return (val, aux), tangent
+                    # the primal outputs do not depend on the tangent, but the batched PCG loop marks them batched
+                    probes, tangent, health = jax.vmap(lambda e: jax.jvp(rollout, (values,), (e,), has_aux=True))(
+                        basis)
+                    return probes[0], jax.tree_util.tree_map(lambda a: a[0], health), tangent
             else:
-                def fn(values):
+                def fn(values, tau, cp_data):
+                    i = self.model.probes.names.index(self.probe)
+
+                    def loss(v):
+                        probes, health = rollout(v)
+                        val, (t, cp) = self._loss_of_series(probes[:, i], self.params(v), tau, cp_data)
+                        return val, (health, t, cp)
+
                     return jax.value_and_grad(loss, has_aux=True)(values)
             self._fns[kind] = jax.jit(fn)
         return self._fns[kind]
 
+    def _loss_fns(self) -> tuple[Callable, Callable]:
+        """Jitted loss of a probe series, and its derivative along (series tangent, parameter direction)."""
+        if "loss" not in self._fns:
+            def loss(series, values, tau, cp_data):
+                return self._loss_of_series(series, self.params(values), tau, cp_data)
+
+            def grad(series, tangent, values, tau, cp_data):
+                basis = jnp.eye(values.shape[0], dtype=values.dtype)
+
+                def along(ts, e):  # total derivative: through the series and through the parameters themselves
+                    return jax.jvp(lambda s, v: loss(s, v, tau, cp_data)[0], (series, values), (ts, e))[1]
+
+                return jax.vmap(along)(tangent, basis)
+
+            self._fns["loss"] = (jax.jit(loss), jax.jit(grad))
+        return self._fns["loss"]
+
     def _call(self, kind: str, values: Sequence[float]):
         v = jnp.asarray(values, self.model.dtype)
+        args = self._data() if kind == "grad" and self.mode == "reverse" else ()
         while True:
-            out = self._compiled(kind)(v)
-            health = (out if kind == "value" else out[0])[1][0]
+            out = self._compiled(kind)(v, *args)
+            health = out[0][1][0] if len(args) else out[1]
             if not bool(health["overflow"]):
                 break
             # grow the table and redo the evaluation
@@ -195,15 +223,24 @@ class Objective:
 
     def value(self, values: Sequence[float]) -> tuple[float, np.ndarray, np.ndarray]:
         """Loss and the simulated (t, Cp) series at `values`."""
-        loss, (_, t, cp) = self._call("value", values)
+        probes, _ = self._call("value", values)
+        i = self.model.probes.names.index(self.probe)
+        loss, (t, cp) = self._loss_fns()[0](probes[:, i], jnp.asarray(values, self.model.dtype), *self._data())
         return float(loss), np.asarray(t), np.asarray(cp)
 
     def value_and_grad(self, values: Sequence[float]) -> tuple[float, np.ndarray]:
         """Loss and d loss / d values (forward, reverse or truncated-horizon "segments" mode, as `mode`)."""
         if self.mode == "segments":
             return self._segments_value_and_grad(values)
-        (loss, _), grad = self._call("grad", values)
-        return float(loss), np.asarray(grad)
+        if self.mode == "reverse":
+            (loss, _), grad = self._call("grad", values)
+            return float(loss), np.asarray(grad)
+        probes, _, tangent = self._call("grad", values)
+        i = self.model.probes.names.index(self.probe)
+        v = jnp.asarray(values, self.model.dtype)
+        loss_fn, grad_fn = self._loss_fns()
+        loss, _ = loss_fn(probes[:, i], v, *self._data())
+        return float(loss), np.asarray(grad_fn(probes[:, i], tangent[:, :, i], v, *self._data()))
 
     def _segment_fns(self) -> tuple[Callable, Callable, Callable]:
         """Jitted (value chunk, chunk with its tangent from a fixed start state, d loss / d series)."""
@@ -225,8 +262,8 @@ class Objective:
                 _, tan, out = jax.vmap(lambda e: jax.jvp(f, (values,), (e,), has_aux=True))(basis)
                 return jax.tree_util.tree_map(lambda a: a[0], out), tan
 
-            def dloss(series, values):
-                return jax.grad(lambda s_: self._loss_of_series(s_, self.params(values))[0])(series)
+            def dloss(series, values, tau, cp_data):
+                return jax.grad(lambda s_: self._loss_of_series(s_, self.params(values), tau, cp_data)[0])(series)
 
             self._fns["segments"] = (jax.jit(value), jax.jit(tangent), jax.jit(dloss))
         return self._fns["segments"]
@@ -268,11 +305,11 @@ class Objective:
             starts.append((k, (st, nb) if self.keep_segment_states else None) if needed else None)
             st, nb = st1, nb1
         full = jnp.asarray(np.concatenate(series))
-        loss, (t, cp) = self._loss_of_series(full, params)
+        loss, (t, cp) = self._loss_of_series(full, params, *self._data())
         loss = float(loss)
         self.last_cp = (np.asarray(t), np.asarray(cp))
         self._last_run = (np.asarray(values, np.float64), full)
-        w = np.asarray(dloss_fn(full, v)).reshape(n_chunks, s_len)
+        w = np.asarray(dloss_fn(full, v, *self._data())).reshape(n_chunks, s_len)
         per_segment = np.einsum("kps,ks->kp", np.stack(tangents), w)
         self.last_segments = [{"first_step": s0[0] * s_len + 1, "steps": s_len, "grad": g.tolist(), "_start": s0[1]}
                               for s0, g in zip(starts, per_segment, strict=True) if s0 is not None]
@@ -303,7 +340,7 @@ class Objective:
                         raise CalibrationError(f"segment from step {lo + 1}: neighbour table overflowed at "
                                                f"{xs.tolist()}")
                     series = base.at[lo:lo + seg["steps"]].set(d.probes[:, i])
-                    losses.append(float(self._loss_of_series(series, self.params(xs))[0]))
+                    losses.append(float(self._loss_of_series(series, self.params(xs), *self._data())[0]))
                 out[k, j] = (losses[0] - losses[1]) / (2 * h)
         return out
 

@@ -3,6 +3,7 @@ recovers the parameter that made its data; `mpsjax calibrate` writes calibration
 
 import json
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -39,6 +40,19 @@ def test_gradient_matches_central_finite_difference(source, key, true, at):
     lp, lm = obj.value([at + h])[0], obj.value([at - h])[0]
     fd = (lp - lm) / (2 * h)
     assert abs(grad[0] - fd) <= 0.02 * abs(fd)
+
+
+def test_the_compiled_run_is_the_same_program_whatever_the_data():
+    """The loss is a small program of its own: two objectives of one case with other data lower to the same run
+    (value and forward-mode gradient), so jax's compile cache serves both with one compile."""
+    cfg = load_config(CASE, ["pressure.source=P-PND-DF"])
+    a = make_objective(cfg, ["pressure.c_s"], CpData.from_arrays(np.linspace(0, 1, 100), np.zeros(100), WINDOW), "L")
+    b = make_objective(cfg, ["pressure.c_s"], CpData.from_arrays(np.linspace(0.25, 0.55, 37), np.ones(37), WINDOW),
+                       "L")
+    assert a.n_steps == b.n_steps and a.mode == b.mode == "forward"
+    v = jnp.asarray([2.0], a.model.dtype)
+    for kind in ("value", "grad"):
+        assert a._compiled(kind).lower(v).as_text() == b._compiled(kind).lower(v).as_text(), kind
 
 
 def test_reverse_mode_with_checkpoints_equals_forward_mode():

@@ -45,8 +45,16 @@ def test_hydrostatic_pressure_is_within_2_percent_of_rho_g_h(runs, source):
 
 
 def test_neighbour_overflow_is_detected_and_the_chunk_rerun():
-    tight = run(_case("P-PND-DF", **{"neighbors.capacity_multiplier": 1.0, "time.end": 0.3}), extra_capacity=-12)
-    roomy = run(_case("P-PND-DF", **{"neighbors.capacity_multiplier": 2.0, "time.end": 0.3}))
+    """A table 12 slots short overflows in the first chunk, grows and re-runs it; a run that starts with the table
+    it grows into (one compiled chunk for both) gives the same answers."""
+    from mpsjax.model import build_model
+    from mpsjax.simulate import allocate_neighbors, grown_capacity
+
+    cfg = _case("P-PND-DF", **{"neighbors.capacity_multiplier": 1.0, "time.end": 0.3})
+    model, state, _ = build_model(cfg)
+    grown = grown_capacity(0, allocate_neighbors(model, state, -12).idx.shape[1])
+    tight = run(cfg, extra_capacity=-12)
+    roomy = run(cfg, extra_capacity=grown)
     assert tight.reallocations >= 1 and roomy.reallocations == 0
     assert not tight.diagnostics["overflow"].any()
     np.testing.assert_allclose(tight.probes["bottom"], roomy.probes["bottom"], rtol=1e-6, atol=1e-3)

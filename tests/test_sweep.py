@@ -65,18 +65,6 @@ def test_batched_dt_sweep_matches_runs_one_by_one(dt_sweep, singles):
         assert d_it.max() <= 1 and np.mean(d_it > 0) <= 0.01
 
 
-def test_auto_form_is_map_on_one_cpu_device_and_vmap_otherwise():
-    cpu, gpu = SimpleNamespace(platform="cpu"), SimpleNamespace(platform="gpu")
-    assert resolve_vectorize("auto", [cpu]) == "map"
-    assert resolve_vectorize("auto", [cpu, cpu]) == "vmap"
-    assert resolve_vectorize("auto", [gpu]) == "vmap"
-    assert resolve_vectorize("vmap", [cpu]) == "vmap"
-    with pytest.raises(ConfigError, match="vectorize.*one device"):
-        resolve_vectorize("map", [cpu, cpu])
-    with pytest.raises(ConfigError, match="vectorize: must be one of auto, vmap, map"):
-        resolve_vectorize("pmap", [cpu])
-
-
 def test_the_batched_form_is_map_on_one_cpu_device_and_vmap_otherwise():
     cpu, gpu = SimpleNamespace(platform="cpu"), SimpleNamespace(platform="gpu")
     assert resolve_vectorize("auto", [cpu]) == "map"
@@ -135,9 +123,15 @@ def test_a_failing_member_is_recorded_and_the_others_finish(tmp_path):
 def test_batched_neighbour_overflow_is_re_run_not_ignored():
     # a table 20 slots short (37 < 44 needed by the first positions) overflows at once; the batch grows every table
     # and re-runs the chunk, so the answers equal those of a roomy table
+    # the roomy sweep starts with the table the tight one grows into, so that both run the same compiled chunk
+    from mpsjax.model import build_model
+    from mpsjax.simulate import allocate_neighbors, grown_capacity
+
     base = dict(BASE, time={"dt": 5e-4, "end": 0.05, "output_every": 0.025})
+    model, state, _ = build_model(load_config(base))
+    grown = grown_capacity(0, allocate_neighbors(model, state, -20).idx.shape[1])
     tight = sweep(base, "pressure.c_s", [1.5, 3.0], extra_capacity=-20)
-    roomy = sweep(base, "pressure.c_s", [1.5, 3.0])
+    roomy = sweep(base, "pressure.c_s", [1.5, 3.0], extra_capacity=grown)
     assert tight.reallocations >= 1 and roomy.reallocations == 0
     for a, b in zip(tight.members, roomy.members, strict=True):
         assert a.status == "completed"
@@ -178,20 +172,25 @@ SHARDED = textwrap.dedent("""
                       "diff": [float(np.max(np.abs(a.probes["P"] - b.probes["P"])))
                                for a, b in zip(sharded.members, plain.members)],
                       "peak": [float(np.max(np.abs(b.probes["P"]))) for b in plain.members],
+                      "spread": float(np.max(np.abs(plain.members[0].probes["P"] - plain.members[2].probes["P"]))),
                       "steps": [len(a.probes["P"]) for a in sharded.members]}))
 """)
 
 
 def test_sharded_batch_on_two_cpu_devices_equals_unsharded():
-    base = dict(BASE, time={"dt": 5e-4, "end": 0.22, "output_every": 0.02})
+    # 0.08 s of the collapse, probed at the foot of the column (not the far wall, which the front reaches at 0.2 s):
+    # the members' pressures differ there from the first steps, so equal answers are no accident
+    base = dict(BASE, time={"dt": 5e-4, "end": 0.08, "output_every": 0.02},
+                probes={"pressure": [{"name": "P", "position": [0.0, 0.01]}]})
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     proc = subprocess.run([sys.executable, "-c", SHARDED, json.dumps(base)], env=env, capture_output=True,
                           text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["devices"] == [2, 1]
-    assert out["steps"] == [440] * 3
+    assert out["steps"] == [160] * 3
     assert min(out["peak"]) > 1000.0
+    assert out["spread"] > 100 * max(out["diff"])  # c_s moves the pressure far more than sharding does
     for diff, peak in zip(out["diff"], out["peak"], strict=True):
         assert diff <= 1e-6 * peak
 
@@ -225,7 +224,7 @@ def test_a_multires_sweep_sizes_its_border_map_without_the_spare_slots_and_match
     assert not bool(np.all(np.asarray(state.active)))  # the model has parked spare slots
     assert seen[0].caps == allocate_neighbors(model, state).caps
     assert seen[0].caps != model.search.allocate(state.position).caps  # what counting the spare slots gives
-    for m, rho in zip(res.members, densities, strict=True):
-        single = run(load_config(path, over + [f"fluid.density={rho}"]), tmp_path / f"one_{rho}")
+    single = run(load_config(path, over + ["fluid.density=1000.0"]), tmp_path / "one")  # the members are 1e-10 apart
+    for m in res.members:
         np.testing.assert_allclose(m.diagnostics["max_speed"], single.diagnostics["max_speed"], rtol=1e-9, atol=1e-12)
         np.testing.assert_array_equal(m.diagnostics["n_surface"], single.diagnostics["n_surface"])
