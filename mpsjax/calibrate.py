@@ -114,6 +114,11 @@ class Objective:
         return float(self.params0.dt)
 
     @property
+    def probe_index(self) -> int:
+        """Column of the fitted probe in the run's probe series."""
+        return self.model.probes.names.index(self.probe)
+
+    @property
     def horizon(self) -> float | None:
         """Segment length (s) of the "segments" gradient; None in the other modes."""
         return self.chunk_steps * self.dt if self.mode == "segments" else None
@@ -174,11 +179,9 @@ class Objective:
                     return probes[0], jax.tree_util.tree_map(lambda a: a[0], health), tangent
             else:
                 def fn(values, tau, cp_data):
-                    i = self.model.probes.names.index(self.probe)
-
                     def loss(v):
                         probes, health = rollout(v)
-                        val, (t, cp) = self._loss_of_series(probes[:, i], self.params(v), tau, cp_data)
+                        val, (t, cp) = self._loss_of_series(probes[:, self.probe_index], self.params(v), tau, cp_data)
                         return val, (health, t, cp)
 
                     return jax.value_and_grad(loss, has_aux=True)(values)
@@ -186,7 +189,8 @@ class Objective:
         return self._fns[kind]
 
     def _loss_fns(self) -> tuple[Callable, Callable]:
-        """Jitted loss of a probe series, and its derivative along (series tangent, parameter direction)."""
+        """Jitted loss of a probe series, and (loss, its derivative along each (series tangent, parameter
+        direction))."""
         if "loss" not in self._fns:
             def loss(series, values, tau, cp_data):
                 return self._loss_of_series(series, self.params(values), tau, cp_data)
@@ -195,9 +199,10 @@ class Objective:
                 basis = jnp.eye(values.shape[0], dtype=values.dtype)
 
                 def along(ts, e):  # total derivative: through the series and through the parameters themselves
-                    return jax.jvp(lambda s, v: loss(s, v, tau, cp_data)[0], (series, values), (ts, e))[1]
+                    return jax.jvp(lambda s, v: loss(s, v, tau, cp_data)[0], (series, values), (ts, e))
 
-                return jax.vmap(along)(tangent, basis)
+                val, grads = jax.vmap(along)(tangent, basis)
+                return val[0], grads
 
             self._fns["loss"] = (jax.jit(loss), jax.jit(grad))
         return self._fns["loss"]
@@ -224,7 +229,7 @@ class Objective:
     def value(self, values: Sequence[float]) -> tuple[float, np.ndarray, np.ndarray]:
         """Loss and the simulated (t, Cp) series at `values`."""
         probes, _ = self._call("value", values)
-        i = self.model.probes.names.index(self.probe)
+        i = self.probe_index
         loss, (t, cp) = self._loss_fns()[0](probes[:, i], jnp.asarray(values, self.model.dtype), *self._data())
         return float(loss), np.asarray(t), np.asarray(cp)
 
@@ -236,17 +241,16 @@ class Objective:
             (loss, _), grad = self._call("grad", values)
             return float(loss), np.asarray(grad)
         probes, _, tangent = self._call("grad", values)
-        i = self.model.probes.names.index(self.probe)
-        v = jnp.asarray(values, self.model.dtype)
-        loss_fn, grad_fn = self._loss_fns()
-        loss, _ = loss_fn(probes[:, i], v, *self._data())
-        return float(loss), np.asarray(grad_fn(probes[:, i], tangent[:, :, i], v, *self._data()))
+        i = self.probe_index
+        loss, grad = self._loss_fns()[1](probes[:, i], tangent[:, :, i], jnp.asarray(values, self.model.dtype),
+                                         *self._data())
+        return float(loss), np.asarray(grad)
 
     def _segment_fns(self) -> tuple[Callable, Callable, Callable]:
         """Jitted (value chunk, chunk with its tangent from a fixed start state, d loss / d series)."""
         if "segments" not in self._fns:
             chunk = make_chunk(self.model, self.chunk_steps)
-            i = self.model.probes.names.index(self.probe)
+            i = self.probe_index
 
             def value(st, nb, values):
                 return chunk(st, nb, self.params(values))
@@ -278,7 +282,7 @@ class Objective:
         t_window0 = self.data.window[0] / math.sqrt(cfg.fluid.gravity / cfg.reference_height)
         s_len = self.chunk_steps
         n_chunks = math.ceil(self.n_steps / s_len)
-        i = self.model.probes.names.index(self.probe)
+        i = self.probe_index
         st, nb = self.state0, self.nbrs0
         series, tangents, starts = [], [], []
         for k in range(n_chunks):
@@ -323,7 +327,7 @@ class Objective:
             raise RuntimeError("segment_finite_differences needs a 'segments' value_and_grad evaluation first, "
                                "with keep_segment_states = True")
         value_fn = self._segment_fns()[0]
-        i = self.model.probes.names.index(self.probe)
+        i = self.probe_index
         x, base = self._last_run
         out = np.zeros((len(self.last_segments), len(x)))
         for k, seg in enumerate(self.last_segments):
