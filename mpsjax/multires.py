@@ -453,8 +453,10 @@ class BorderMapping:
         fict_row = max(fict_row, int(np.ceil((0.75 if self.cover_strays else 0.5) * dens_f)))
         near_w = 0 if probe.near is None else min(max(width_f, width_c),
                                                   int(np.asarray(probe.near < m).sum(axis=1).max() * mult) + extra)
+        # the border rows by the band alone, not also at most the fine slots: a model grown by spare slots
+        # (`model.grow_slots`) then keeps the program of one built with them (the same shapes, one compile)
         caps = (cell_f, cell_c, width_f, width_c, band, fict, max(1, int(fict_row * mult) + extra),
-                min(max(1, nf), max(8, int(rows_cap * mult) + extra)), near_w)
+                max(8, int(rows_cap * mult) + extra), near_w)
         table, _ = mapped(caps)
         return table
 

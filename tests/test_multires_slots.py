@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import h5py
+import jax
 import numpy as np
 import pytest
 
@@ -68,6 +69,19 @@ def test_a_grown_border_map_is_the_map_of_the_grown_model():
     np.testing.assert_array_equal(np.asarray(moved.fictitious), used)
     np.testing.assert_array_equal(np.sort(np.asarray(moved.parents)[used], axis=1),
                                   np.sort(np.asarray(fresh.parents)[used], axis=1))
+
+
+def test_a_model_grown_by_spare_slots_has_the_border_map_shapes_of_one_built_with_them():
+    """The map's capacities do not depend on the spare slots, so a grown model runs the program a model built with
+    those slots compiles. Here the fine box holds no fluid at the start, only its walls (300 slots) and 4 spare
+    ones, and the border rows are sized by the band alone: they had been capped at the fine slots, 304 rows
+    against 368 in the grown model, which then compiled its chunk again."""
+    model, state, _ = build_model(load_config(None, DAM_BREAK))
+    new, grown, ins = grow_slots(model, state, SHORT_FINE)
+    moved = grow_table(simulate.allocate_neighbors(model, state), ins, model.park, model.search.origin)
+    fresh = simulate.allocate_neighbors(new, grown)
+    assert moved.caps == fresh.caps
+    assert jax.tree.map(np.shape, moved) == jax.tree.map(np.shape, fresh)
 
 
 def test_a_small_dam_break_flows_across_the_border_conserving_fluid_volume_and_grows_its_spare_slots(tmp_path,
