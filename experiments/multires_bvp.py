@@ -28,7 +28,7 @@ from mpsjax.config import load_config  # noqa: E402
 from mpsjax.geometry import DUMMY, FLUID  # noqa: E402
 from mpsjax.model import build_model  # noqa: E402
 from mpsjax.simulate import allocate_neighbors  # noqa: E402
-from mpsjax.step import assemble_pressure, make_pressure_solve, row_constants  # noqa: E402
+from mpsjax.step import assemble_pressure, make_pressure_solve, near_sweeper, row_constants  # noqa: E402
 
 LENGTH, HEIGHT, BORDER = 6.0, 2.0, 3.0
 SUCTION = (0.0, 0.0, 1.0, 0.6)  # region of the sink, m
@@ -61,15 +61,23 @@ def solve(l0: float, multires: bool, preconditioner: str = "multigrid") -> dict:
     pos = np.asarray(x)
     top = (kind == FLUID) & (pos[:, 1] > HEIGHT - spacing)  # the top row: P = 0
     unknown = jnp.asarray((kind != DUMMY) & ~top)
-    # jitted: op by op, the assembly runs many small programs (most of the time of a small case)
-    system = jax.jit(lambda y, t, u: assemble_pressure(model, rows, model.search.pairs(y, t), t, u,
-                                                       jnp.asarray(0.0))[0])(x, table, unknown)
+    near_pairs = getattr(model.search, "near_pairs", None)
+
+    @jax.jit  # op by op, the assembly runs many small programs (most of the time of a small case)
+    def assemble(y, t, u):
+        """K, and the V-cycle's near-table sweep operator where the time step has one."""
+        system = assemble_pressure(model, rows, model.search.pairs(y, t), t, u, jnp.asarray(0.0))[0]
+        near = None if near_pairs is None else near_pairs(y, t)
+        carrier_near = None if near is None else near.neighbour_values(jnp.asarray(model.kind) != DUMMY, fill=False)
+        return system, near_sweeper(model, rows, near, carrier_near, system)
+
+    system, sweeper = assemble(x, table, unknown)
     x0, y0, x1, y1 = SUCTION
     inside = (kind == FLUID) & (pos[:, 0] > x0) & (pos[:, 0] < x1) & (pos[:, 1] > y0) & (pos[:, 1] < y1)
     f = -jnp.asarray(np.where(inside, STRENGTH, 0.0))  # K = -lap: f = -S
     solve_ppe = make_pressure_solve(model)  # the time step's solver: CG or GMRES, with its preconditioner
-    run = jax.jit(lambda s, b: solve_ppe(s, b, jnp.zeros_like(b), x))
-    p, info = run(system, f)
+    run = jax.jit(lambda s, w, b: solve_ppe(s, b, jnp.zeros_like(b), x, sweeper=w))
+    p, info = run(system, sweeper, f)
     p.block_until_ready()
     return dict(pos=pos, p=np.asarray(p), kind=kind, fine=spacing == model.l0, n=int(live.sum()),
                 n_fluid=int((kind == FLUID).sum()), iterations=int(info.iterations),

@@ -139,6 +139,18 @@ def _sweep_table(sweeper: ppe.NearOperator | None) -> tuple | None:
     return jax.lax.stop_gradient((sweeper.idx, sweeper.offdiag.astype(sweeper.diag.dtype)))
 
 
+def near_sweeper(model: Model, rows: RowConstants, near, carrier_near: jnp.ndarray | None,
+                 system: ppe.PoissonSystem) -> ppe.NearOperator | None:
+    """The V-cycle's fine-level sweep operator, K over the `near` pairs (`multigrid.sweep_table: near`;
+    `carrier_near`: their non-dummy neighbours), or None where the cycle sweeps with K itself. Under GMRES any
+    fixed preconditioner will do; under PCG the near-table K is SPD, so the cycle stays symmetric."""
+    if model.multigrid is None or model.cfg.multigrid.sweep_table != "near" or near is None:
+        return None
+    dtype = jnp.float32 if model.cfg.multigrid.sweep_precision == "float32" else None
+    return ppe.near_operator(near, jnp.where(carrier_near, near.weight(rows.re_lap), 0.0), rows.lap_coef, system,
+                             dtype=dtype)
+
+
 def make_pressure_solve(model: Model) -> Callable:
     """(K, f, x0, positions[, hierarchy]) -> (P, SolveInfo): PCG (single resolution) or GMRES (multiresolution,
     asymmetric K), preconditioned by Jacobi or by the multigrid V-cycle: on the given hierarchy, else on one built
@@ -202,10 +214,6 @@ def make_substages(model: Model) -> Stages:
     mr = cfg.multires
     pnd_dropped = 1.0 - mr.border_pnd if model.multires else 0.0  # the part of the PND term left out in the band
     border_shift = shifting.enabled and shifting.region == "border"
-    # the V-cycle's sweeps over the near table (`multigrid.sweep_table`): under GMRES any fixed preconditioner,
-    # under PCG a symmetric V-cycle of the SPD near-table K
-    near_sweeps = model.multigrid is not None and cfg.multigrid.sweep_table == "near"
-    sweep_dtype = jnp.float32 if cfg.multigrid.sweep_precision == "float32" else None
 
     def particle_shift(ps, surface, moving, band, params):
         """Particle shifting (`mpsjax.shifting`), limited to the border band with region 'border'."""
@@ -257,10 +265,7 @@ def make_substages(model: Model) -> Stages:
             g_dot_x = sum(gvec[a] * ps.xij[a] for a in range(model.dim))
             f = f + lap_coef * rho * jnp.sum(jnp.where(dummy_j, w_l * g_dot_x, 0.0), axis=1)
         carrier_near = None if pn is ps else pn.neighbour_values(carrier, fill=False)
-        sweeper = None
-        if near_sweeps and pn is not ps:
-            sweeper = ppe.near_operator(pn, jnp.where(carrier_near, pn.weight(re_l), 0.0), rows.lap_coef, system,
-                                        dtype=sweep_dtype)
+        sweeper = near_sweeper(model, rows, None if pn is ps else pn, carrier_near, system)
         hier, cpl = state.preconditioner, None
         if hier is not None:  # the multigrid hierarchy kept between steps, rebuilt every `refresh` steps
             k = jax.lax.stop_gradient(system)
