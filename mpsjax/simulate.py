@@ -14,7 +14,7 @@ import numpy as np
 from mpsjax.config import Config, to_yaml
 from mpsjax.model import Model, Params, ParticleState, build_model, grow_slots
 from mpsjax.multires import grow_table
-from mpsjax.step import StepDiagnostics, make_chunk
+from mpsjax.step import StepDiagnostics, make_run_chunk
 
 
 class SimulationError(RuntimeError):
@@ -81,7 +81,7 @@ def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | Non
         params: Params | None = None, extra_capacity: int = 0) -> RunResult:
     """Run a validated case to `time.end`; writes DIR/result.h5 (+ result.xmf) when `out_dir` is given.
 
-    `progress(step, n_total, time, ppe_iterations, particle_steps_per_s)` is called after every chunk.
+    `progress(step, n_total, time, ppe_iterations, particle_steps_per_s)` is called after every output interval.
     `extra_capacity` adds slots to (negative: removes them from) the first neighbour table, e.g. to exercise
     the overflow re-run.
     On failure the HDF5 file keeps everything up to the failing step and SimulationError is raised.
@@ -137,24 +137,57 @@ def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | Non
                      reallocations=runner.reallocations, path=path, slot_growths=runner.growths)
 
 
-class ChunkRunner:
-    """Runs `make(model, n)` (a scan chunk of n steps, jitted once per model and n) from a state, re-running it
-    from that state with a larger neighbour table while a step overflowed (`run_growing`) and, for a
-    multiresolution model, with more spare slots while its conversions ran out (`more_slots`): the one re-run
-    loop of `mpsjax run` and the step-by-step tools. `model` is the (possibly grown) model the outputs belong to."""
+CHUNK_STEPS = 64  # steps one compiled chunk of `mpsjax run` holds (`step.make_run_chunk`): the same program for
+#                   every output interval and end time of a model; longer intervals take several calls
 
-    def __init__(self, model: Model, make: Callable[[Model, int], Callable] = make_chunk):
+
+class ChunkRunner:
+    """Runs `n` steps from a state, re-running a chunk from its start with a larger neighbour table while a step
+    overflowed (`run_growing`) and, for a multiresolution model, with more spare slots while its conversions ran
+    out (`more_slots`): the one re-run loop of `mpsjax run` and the step-by-step tools. By default the steps go in
+    chunks of at most CHUNK_STEPS (`step.make_run_chunk`, compiled once per model whatever `n`); a `make(model, n)`
+    given instead (an n-step function of (state, nbrs, params)) is compiled once per model and n. `model` is the
+    (possibly grown) model the outputs belong to."""
+
+    def __init__(self, model: Model, make: Callable[[Model, int], Callable] | None = None):
         self.model, self.make = model, make
         self.compiled: dict[tuple[int, int], Callable] = {}
         self.reallocations = self.growths = 0
 
     def __call__(self, state: ParticleState, nbrs, params: Params, n: int, where: str = "") -> tuple[object, tuple]:
-        """(the table it ran with, the outputs of the chunk from `state`)."""
-        for in_a_row in range(MAX_REALLOCATIONS + 1):
+        """(the table the first chunk ran with, the outputs of the n steps from `state`)."""
+        if self.make is not None:
+            return self._chunk(state, nbrs, params, n, where)
+        first, parts = None, []
+        for start in range(0, n, CHUNK_STEPS):
+            ran, (state, nbrs, diags) = self._chunk(state, nbrs, params, min(CHUNK_STEPS, n - start), where)
+            first = ran if first is None else first
+            parts.append(diags)
+            if not _healthy(diags):  # the caller stops the run at that step (`_first_failure`): no more chunks
+                break
+        diags = parts[0] if len(parts) == 1 else jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+        return first, (state, nbrs, diags)
+
+    def _program(self, n: int) -> Callable:
+        if self.make is not None:
             key = (self.model.n_particles, n)
             if key not in self.compiled:
                 self.compiled[key] = jax.jit(self.make(self.model, n))
-            nbrs, out, grown = run_growing(self.compiled[key], self.model, state, nbrs, params, where=where)
+            return self.compiled[key]
+        key = (self.model.n_particles, CHUNK_STEPS)
+        if key not in self.compiled:
+            self.compiled[key] = jax.jit(make_run_chunk(self.model, CHUNK_STEPS))
+        fn = self.compiled[key]
+
+        def first_n(state, nbrs, params):  # the rows of the n steps taken, on the host
+            state, nbrs, diags = fn(state, nbrs, params, np.int32(n))
+            return state, nbrs, jax.tree.map(lambda x: np.asarray(x)[:n], diags)
+
+        return first_n
+
+    def _chunk(self, state: ParticleState, nbrs, params: Params, n: int, where: str) -> tuple[object, tuple]:
+        for in_a_row in range(MAX_REALLOCATIONS + 1):
+            nbrs, out, grown = run_growing(self._program(n), self.model, state, nbrs, params, where=where)
             self.reallocations += grown
             short = slots_short(self.model, out[2])
             if not short or in_a_row == MAX_REALLOCATIONS:  # then the out-of-slots step stops the run
@@ -163,6 +196,11 @@ class ChunkRunner:
             self.compiled.clear()  # the old model's programs are not called again
             self.growths += 1
         return nbrs, out
+
+
+def _healthy(diags: StepDiagnostics) -> bool:
+    """No step of a chunk went wrong in a way that always stops a run (non-finite values, escaped particles)."""
+    return bool(np.all(np.asarray(diags.finite))) and not bool(np.any(np.asarray(diags.escaped)))
 
 
 def slots_short(model: Model, diags: StepDiagnostics, steps: np.ndarray | None = None) -> int:

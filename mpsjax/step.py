@@ -473,6 +473,32 @@ def make_chunk(model: Model, n_steps: int) -> Callable:
     return chunk
 
 
+def make_run_chunk(model: Model, capacity: int) -> Callable:
+    """Up to `capacity` steps, as many as the traced `n_steps` asks: (state, nbrs, params, n_steps) -> (state, nbrs,
+    diagnostics stacked (capacity, ...), the rows past n_steps zero).
+
+    One compiled program serves every chunk length up to `capacity` (each output interval, the last partial one,
+    any `time.end`), so a case compiles its step once whatever its times. A `lax.while_loop`, so forward only:
+    the calibration, which differentiates its rollouts, scans `make_chunk`."""
+    step = make_step(model)
+
+    def chunk(state, nbrs, params, n_steps):
+        shapes = jax.eval_shape(step, state, nbrs, params)[2]
+        rows = jax.tree.map(lambda s: jnp.zeros((capacity,) + s.shape, s.dtype), shapes)
+
+        def body(carry):
+            k, st, nb, ds = carry
+            st, nb, d = step(st, nb, params)
+            ds = jax.tree.map(lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, k, 0), ds, d)
+            return k + 1, st, nb, ds
+
+        _, state, nbrs, diags = jax.lax.while_loop(lambda c: c[0] < n_steps, body,
+                                                   (jnp.asarray(0, jnp.int32), state, nbrs, rows))
+        return state, nbrs, diags
+
+    return chunk
+
+
 def make_mapped_chunk(model: Model, n_steps: int) -> Callable:
     """The batched chunk as a `lax.map` over the members instead of a `vmap`; same call and output layout.
 
