@@ -209,10 +209,12 @@ class Objective:
 
     def _call(self, kind: str, values: Sequence[float]):
         v = jnp.asarray(values, self.model.dtype)
-        args = self._data() if kind == "grad" and self.mode == "reverse" else ()
+        # reverse mode returns ((loss, (health, t, cp)), grad) and takes the data; the others (probes, health, ...)
+        reverse = kind == "grad" and self.mode == "reverse"
+        args = self._data() if reverse else ()
         while True:
             out = self._compiled(kind)(v, *args)
-            health = out[0][1][0] if len(args) else out[1]
+            health = out[0][1][0] if reverse else out[1]
             if not bool(health["overflow"]):
                 break
             # grow the table and redo the evaluation
