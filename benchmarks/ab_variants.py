@@ -34,32 +34,3 @@ def two_largest_moves(x, reference, skin):
     d = jnp.sqrt(jnp.sum((x - reference) ** 2, axis=1))
     first = jnp.argmax(d)
     return ~((d[first] + jnp.max(d.at[first].set(0.0)) < skin) & jnp.all(jnp.isfinite(d)))
-
-
-def near_table_gathered(model):
-    """The single-resolution neighbour search before 2026-12-25 (Performance, change 60): the table rebuilt in
-    candidate order and its near rows packed from it by a second pass (`neighbors.near_rows`), the near pairs'
-    geometry gathered on their own (`--before-model ab_variants:near_table_gathered`)."""
-    from mpsjax import neighbors
-
-    class Gathered(neighbors.NeighborSearch):
-        def near_pairs(self, position, nbrs, full=None):
-            return super().near_pairs(position, nbrs)
-
-        def update(self, position, nbrs):
-            x = position - neighbors.jnp.asarray(self.origin, position.dtype)
-            radius = self.cutoff + self.skin
-
-            def rebuild(nb):
-                idx, overflow = neighbors.build_table(self.grid, x, radius, nb.cell_capacity, nb.idx.shape[1])
-                near, short = neighbors.near_rows(x, idx, self.near_cutoff + self.skin, nb.near.shape[1])
-                return nb.set(idx=idx, reference_position=x, near=near,
-                              did_buffer_overflow=nb.did_buffer_overflow | overflow | short)
-
-            moved = neighbors.moved_past_half_skin(x, nbrs.reference_position, self.skin)
-            return neighbors.jax.lax.cond(moved, rebuild, lambda nb: nb, nbrs)
-
-    search = model.search
-    assert search.grid is not None and search.near_cutoff is not None, "a cells/strips search with a near table"
-    old = Gathered(**{f.name: getattr(search, f.name) for f in dataclasses.fields(search)})
-    return dataclasses.replace(model, search=old)

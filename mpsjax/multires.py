@@ -563,9 +563,8 @@ class BorderMapping:
         """Pair geometry over real and fictitious neighbours (fictitious at the midpoint of their parents)."""
         return self._geometry(position, table, table.idx, self._site_fade(position, table))
 
-    def near_pairs(self, position: jnp.ndarray, table: MappedTable, full: Pairs | None = None) -> Pairs | None:
-        """Pair geometry of the near sub-table (the pairs within the near radius of each row), None without one.
-        `full` (the table's pairs) is not used: the map's near rows are not a prefix of its rows."""
+    def near_pairs(self, position: jnp.ndarray, table: MappedTable) -> Pairs | None:
+        """Pair geometry of the near sub-table (the pairs within the near radius of each row), None without one."""
         if table.near is None:
             return None
         return self._geometry(position, table, table.near, self._site_fade(position, table))

@@ -145,17 +145,6 @@ def near_rows(x: jnp.ndarray, idx: jnp.ndarray, radius: float, width: int):
     return near, total > width
 
 
-def near_first(x: jnp.ndarray, idx: jnp.ndarray, radius: float, width: int):
-    """Table `idx` with the slots closer than `radius` at x moved ahead of the rest of their row (jittable);
-    returns (idx, near, overflow), near being those first `width` slots: the sub-table `near_rows` packs, now a
-    prefix of the table, so its pair geometry is a slice of the table's (`NeighborSearch.near_pairs`)."""
-    n = x.shape[0]
-    keep = idx < n
-    close = keep & (_squared_distances(x, x, idx) < radius * radius)
-    idx, near, _, most = compact_near_first(keep, close, idx.shape[1], width, idx, fill=n)
-    return idx, near, most > width
-
-
 @dataclass(frozen=True)
 class CellGrid:
     """Static search grid: cells of side >= cutoff + skin over the box, so candidates lie in the 3^d cells around."""
@@ -327,28 +316,6 @@ def compact_rows(keep: jnp.ndarray, width: int, *arrays: jnp.ndarray, fill=None)
     return packed, jnp.max(count[:, -1])
 
 
-def compact_near_first(keep: jnp.ndarray, near: jnp.ndarray, width: int, near_width: int, values: jnp.ndarray,
-                       fill):
-    """Pack the kept entries of every row of (N, M) `values` into `width` slots with the `near` ones (a subset of
-    `keep`) ahead of the rest, each group in order (jittable); returns (packed, head, largest kept count, largest
-    near count), head being the first `near_width` slots of `packed` with everything past a row's near entries set
-    to `fill`."""
-    n, m = keep.shape
-    rest = keep & ~near
-    if m < 4096:  # both running counts from one pass: near entries count 1, the rest 2^12 (exact below 2^24)
-        both = row_counts(near.astype(jnp.int32) + (rest.astype(jnp.int32) << 12))
-        c_near, c_rest = both & 4095, both >> 12
-    else:
-        c_near, c_rest = row_counts(near), row_counts(rest)
-    n_near = c_near[:, -1:]
-    col = jnp.where(near, c_near - 1, jnp.where(rest, n_near + c_rest - 1, width))  # `width`: dropped
-    rows = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], (n, m))
-    packed = jnp.full((n, width), fill, values.dtype).at[rows, col].set(values, mode="drop")
-    near_width = min(near_width, width)
-    head = jnp.where(jnp.arange(near_width)[None] < n_near, packed[:, :near_width], fill)
-    return packed, head, jnp.max(n_near[:, 0] + c_rest[:, -1]), jnp.max(n_near)
-
-
 def _cell_counts(grid: CellGrid, x: np.ndarray) -> int:
     c = np.clip(np.floor(np.asarray(x) / grid.side).astype(np.int64), 0, np.asarray(grid.shape) - 1)
     flat = np.ravel_multi_index(tuple(c.T), grid.shape)
@@ -421,7 +388,7 @@ def build_pairs(grid: CellGrid | StripGrid, queries: jnp.ndarray, points: jnp.nd
 
 # the allocate's builds, compiled once per grid, shape and capacities (the grids hash: static arguments)
 _build_table_jit = jax.jit(build_table, static_argnums=(0, 2, 3, 4))
-_near_first_jit = jax.jit(near_first, static_argnums=(2, 3))
+_near_rows_jit = jax.jit(near_rows, static_argnums=(2, 3))
 
 
 def moved_past_half_skin(x: jnp.ndarray, reference: jnp.ndarray, skin: float) -> jnp.ndarray:
@@ -502,9 +469,9 @@ class NeighborSearch:
             r_near = self.near_cutoff + self.skin
 
             def pack(width: int):
-                return _near_first_jit(x, idx, r_near, width)
+                return _near_rows_jit(x, idx, r_near, width)
 
-            idx, near, short = pack(sized(pack(idx.shape[1])[1], idx.shape[1]))
+            near, short = pack(sized(pack(idx.shape[1])[0], idx.shape[1]))
             overflow = overflow | short
         return NeighborTable(idx=idx, reference_position=x, did_buffer_overflow=overflow, cell_capacity=cell_cap,
                              near=near)
@@ -513,19 +480,10 @@ class NeighborSearch:
         """Pair geometry of the table at `position`."""
         return pair_geometry(position, nbrs.idx)
 
-    def near_pairs(self, position: jnp.ndarray, nbrs, full: Pairs | None = None) -> Pairs | None:
-        """Pair geometry of the near sub-table (pairs within near_cutoff), None where the table has none. The near
-        rows are the first slots of the table's rows (`near_first`), so with `full`, the table's pairs at the same
-        positions, they are a slice of it: no gathers of their own."""
+    def near_pairs(self, position: jnp.ndarray, nbrs) -> Pairs | None:
+        """Pair geometry of the near sub-table (pairs within near_cutoff), None where the table has none."""
         near = getattr(nbrs, "near", None)
-        if near is None:
-            return None
-        if full is None:
-            return pair_geometry(position, near)
-        k = near.shape[1]
-        valid = near < position.shape[0]
-        return Pairs(idx=near, valid=valid, xij=jnp.where(valid, full.xij[:, :, :k], 0.0),
-                     r=jnp.where(valid, full.r[:, :k], jnp.inf))
+        return None if near is None else pair_geometry(position, near)
 
     def update(self, position: jnp.ndarray, nbrs):
         """Keep the table while every particle moved less than skin/2 since it was built, else rebuild (jittable)."""
@@ -538,7 +496,7 @@ class NeighborSearch:
             idx, overflow = build_table(self.grid, x, radius, nb.cell_capacity, nb.idx.shape[1])
             near = nb.near
             if near is not None:
-                idx, near, short = near_first(x, idx, self.near_cutoff + self.skin, near.shape[1])
+                near, short = near_rows(x, idx, self.near_cutoff + self.skin, near.shape[1])
                 overflow = overflow | short
             return nb.set(idx=idx, reference_position=x, did_buffer_overflow=nb.did_buffer_overflow | overflow,
                           near=near)

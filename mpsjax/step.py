@@ -198,7 +198,7 @@ def make_substages(model: Model) -> Stages:
 
     def near(position, nbrs, full):
         """Pairs of the near sub-table (PND, divergence, collision, gradient), or `full` where there is none."""
-        pn = None if near_geometry is None else near_geometry(position, nbrs, full)
+        pn = None if near_geometry is None else near_geometry(position, nbrs)
         return full if pn is None else pn
     hydrostatic_dummies = pc.dummy_term == "hydrostatic"
     lower = jnp.asarray(model.lower, dtype)

@@ -252,30 +252,3 @@ def test_step_with_the_near_table_equals_the_step_without():
     gap = float(jnp.max(jnp.abs(near_sweeps.pressure - without.pressure))) / scale
     print(f"near-table sweeps: max |dp| = {gap:.2e} of the peak")
     assert 1e-12 < gap < 1e-4
-
-
-@pytest.mark.parametrize("backend", ["cells", "strips"])
-def test_near_rows_lead_every_row_so_their_geometry_is_a_slice_of_the_table(models, strips, backend):
-    """Built or rebuilt, every row lists its near pairs first: the near sub-table is the start of each row, and
-    the near pairs sliced from the table's pairs are the near table's own geometry (distances bit for bit)."""
-    model = models[0] if backend == "cells" else strips
-    search, state = model.search, models[2]
-    x = _scrambled(model, state, 0.3 * model.l0)
-    n = x.shape[0]
-    built = search.allocate(x)  # sized at the scrambled positions, then rebuilt on the lattice
-    rebuilt = jax.jit(search.rebuild)(state.position, built)
-    for nb, y in ((built, x), (rebuilt, state.position)):
-        assert not bool(nb.did_buffer_overflow)
-        idx, near = np.asarray(nb.idx), np.asarray(nb.near)
-        k = near.shape[1]
-        count = np.sum(near < n, axis=1)
-        assert count.max() > 0 and np.all(near[np.arange(k)[None] >= count[:, None]] == n)
-        held = near < n
-        assert np.array_equal(near[held], idx[:, :k][held])
-        full = search.pairs(y, nb)
-        sliced, own = search.near_pairs(y, nb, full), search.near_pairs(y, nb)
-        assert np.array_equal(np.asarray(sliced.idx), np.asarray(own.idx))
-        np.testing.assert_array_equal(np.asarray(sliced.r), np.asarray(own.r))
-        held3 = np.broadcast_to(held, own.xij.shape)
-        np.testing.assert_array_equal(np.asarray(sliced.xij)[held3], np.asarray(own.xij)[held3])
-    assert not np.array_equal(np.asarray(built.idx), np.asarray(rebuilt.idx))  # the scramble changed the rows
