@@ -143,9 +143,6 @@ class NeighborConfig:
                              "partition.neighbor_list (multires: strips or cells build the border map)")
     near_table: bool = _spec(True, doc="strips / cells backends: a second table of the pairs within re_pnd / re_grad "
                                        "(+ skin), built with the first, for the short-range operators")
-    sort_by_cell: bool = _spec(True, doc="number the particles of a single-resolution tank by search cell (column, "
-                                         "then row, then height) instead of fluid first, so that the pairs of a "
-                                         "table row lie close in memory")
 
 
 @dataclass(frozen=True)

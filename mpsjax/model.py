@@ -16,7 +16,7 @@ from mpsjax.geometry import FLUID, build_multires_tank, build_tank
 from mpsjax.kernel import LatticeConstants, lattice_constants
 from mpsjax.multigrid import Hierarchy, MultigridLayout, make_layout, placeholder, with_slots
 from mpsjax.multires import SHORT_COARSE, SHORT_FINE, BorderMapping
-from mpsjax.neighbors import NeighborSearch, cell_order
+from mpsjax.neighbors import NeighborSearch
 from mpsjax.probes import Probes, build_probes
 from mpsjax.sources import SourceTerm, make_source
 from mpsjax.surface import pnd_count_criterion, pnd_criterion
@@ -121,9 +121,6 @@ def build_model(cfg: Config, spare: tuple[int, int] | None = None) -> tuple[Mode
     dim = position.shape[1]
     k = cfg.kernel
     c_pnd, c_grad, c_lap = (lattice_constants(re, l0, dim) for re in (k.re_pnd, k.re_grad, k.re_lap))
-    if not mr.enabled and cfg.neighbors.sort_by_cell:  # memory order = search order (the map keeps slot ranges)
-        order = cell_order(position, c_lap.re + cfg.neighbors.skin * l0)
-        position, kind = position[order], kind[order]
     near_cutoff = max(c_pnd.re, c_grad.re, cfg.collision.distance * l0) if cfg.neighbors.near_table else None
     fs = cfg.free_surface
     if fs.criterion == "pnd":

@@ -391,13 +391,6 @@ _build_table_jit = jax.jit(build_table, static_argnums=(0, 2, 3, 4))
 _near_rows_jit = jax.jit(near_rows, static_argnums=(2, 3))
 
 
-def cell_order(position: np.ndarray, side: float) -> np.ndarray:
-    """Permutation numbering particles by cell of side `side` (column, then row, then height; host side)."""
-    x = np.asarray(position, np.float64)
-    cell = np.floor((x - x.min(axis=0)) / side).astype(np.int64)
-    return np.lexsort((x[:, -1], cell[:, -1], cell[:, 0]))
-
-
 def moved_past_half_skin(x: jnp.ndarray, reference: jnp.ndarray, skin: float) -> jnp.ndarray:
     """True when some particle moved skin/2 or more since `reference` (or a position is not finite): a table built
     with radius cutoff + skin is then no longer sure to hold every pair closer than cutoff."""
