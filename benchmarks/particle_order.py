@@ -113,7 +113,7 @@ def main() -> None:
             times[name].append((time.perf_counter() - t0) / args.steps * 1e3)
             if bool(np.any(np.asarray(out[2].overflow))):
                 raise SystemExit(f"{name}: the neighbour table overflowed within {args.steps} steps; use fewer")
-            if r == 0:  # the largest pressure after the chunk, back in the built order: the same flow
+            if r == 0:  # the largest pressure after the chunk (order-free): the same flow
                 pressure[name] = float(np.max(np.asarray(out[0].pressure)))
     base = float(np.median(times["as built"]))
     res = {"date": date.today().isoformat(), "machine": f"{platform.machine()} {platform.processor()}".strip(),
