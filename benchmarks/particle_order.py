@@ -92,16 +92,14 @@ def main() -> None:
     side = float(model.search.cutoff + model.search.skin)
     orders = {"as built": np.arange(n), "sorted by cell": cell_order(x, side),
               "random": np.random.default_rng(args.seed).permutation(n)}
-    variants = {}
-    for name, perm in orders.items():
-        m, s = (model, state) if name == "as built" else permuted(cfg, state, perm)
-        if name == "as built" and state.preconditioner is not None:
-            s = dataclasses.replace(s, preconditioner=multigrid.placeholder(m.multigrid, n, m.dtype))
+    variants, spread = {}, {}
+    for name, perm in orders.items():  # "as built" too: the identity, so every variant starts the same way
+        m, s = permuted(cfg, state, perm)
         nb = allocate_neighbors(m, s)
         fn = jax.jit(make_chunk(m, args.steps)).lower(s, nb, params).compile()
-        variants[name] = (fn, s, nb)
-        print(f"{name}: table width {nb.idx.shape[1]}, mean pair distance in memory {memory_distance(nb, n):.0f} "
-              f"slots", flush=True)
+        variants[name], spread[name] = (fn, s, nb), memory_distance(nb, n)
+        print(f"{name}: table width {nb.idx.shape[1]}, mean pair distance in memory {spread[name]:.0f} slots",
+              flush=True)
     times: dict[str, list[float]] = {k: [] for k in variants}
     pressure: dict[str, float] = {}
     names = list(variants)
@@ -121,7 +119,7 @@ def main() -> None:
            "warm_s": args.warm, "steps": args.steps, "rounds": args.rounds,
            "ms_per_step": times, "median_ms": {k: float(np.median(v)) for k, v in times.items()},
            "over_as_built": {k: float(np.median(v)) / base for k, v in times.items()},
-           "mean_pair_distance_slots": {k: memory_distance(variants[k][2], n) for k in variants},
+           "mean_pair_distance_slots": spread,
            "max_pressure_after_first_chunk_pa": pressure}
     print(json.dumps(res, indent=2))
     if args.out:

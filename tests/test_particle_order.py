@@ -1,4 +1,4 @@
-"""benchmarks/particle_order.py: a tank renumbered (by cell, at random) is the same tank and flows the same."""
+"""benchmarks/particle_order.py: a tank renumbered by cell is the same tank and flows the same."""
 
 import jax
 import numpy as np
