@@ -40,7 +40,8 @@ import numpy as np
 from mpsjax.config import CALIBRATABLE_KEYS, CALIBRATION_HORIZON, CALIBRATION_MODES, PARAM_KEYS, Config, ConfigError
 from mpsjax.metrics import load_reference
 from mpsjax.model import Model, Params, ParticleState, build_model
-from mpsjax.simulate import allocate_neighbors, grown_capacity
+from mpsjax.neighbors import Spare
+from mpsjax.simulate import allocate_neighbors, grown_capacity, overflow_mask
 from mpsjax.step import make_chunk
 
 CALIBRATABLE = {k: PARAM_KEYS[k] for k in CALIBRATABLE_KEYS}  # config key -> Params field (all positive)
@@ -102,7 +103,7 @@ class Objective:
     params0: Params
     nbrs0: object  # jax-md NeighborList at state0, grown when an evaluation overflows it
     _fns: dict = dataclasses.field(default_factory=dict)
-    _extra: int = 0
+    _extra: int | Spare = 0
     evaluations: int = 0
     last_segments: list = dataclasses.field(default_factory=list)  # per segment of the last "segments" gradient
     last_cp: tuple | None = None  # (t, Cp) of the last "segments" gradient's run
@@ -134,7 +135,8 @@ class Objective:
         def body(carry, _):
             st, nb = carry
             st, nb, d = chunk(st, nb, params)
-            flags = (jnp.any(d.overflow), jnp.all(d.finite), jnp.sum(~d.ppe_converged), jnp.sum(d.escaped))
+            flags = (jnp.bitwise_or.reduce(d.overflow), jnp.all(d.finite), jnp.sum(~d.ppe_converged),
+                     jnp.sum(d.escaped))
             return (st, nb), (d.probes, flags)
 
         if self.mode == "reverse":
@@ -142,7 +144,7 @@ class Objective:
         n_chunks = math.ceil(self.n_steps / self.chunk_steps)
         _, (probes, flags) = jax.lax.scan(body, (self.state0, self.nbrs0), None, length=n_chunks)
         overflow, finite, unconverged, escaped = flags
-        health = {"overflow": jnp.any(overflow), "finite": jnp.all(finite),
+        health = {"overflow": jnp.bitwise_or.reduce(overflow), "finite": jnp.all(finite),
                   "unconverged": jnp.sum(unconverged), "escaped": jnp.sum(escaped)}
         return probes.reshape(-1, probes.shape[-1]), health
 
@@ -215,10 +217,11 @@ class Objective:
         while True:
             out = self._compiled(kind)(v, *args)
             health = out[0][1][0] if reverse else out[1]
-            if not bool(health["overflow"]):
+            ran_out = int(health["overflow"])
+            if not ran_out:
                 break
-            # grow the table and redo the evaluation
-            self._extra = grown_capacity(self._extra, self.nbrs0.idx.shape[1])
+            # grow the capacities that ran out and redo the evaluation
+            self._extra = grown_capacity(self._extra, self.nbrs0, ran_out)
             self.nbrs0 = self.model.search.allocate(self.state0.position, extra_capacity=self._extra)
             self._fns.clear()
         self.evaluations += 1
@@ -295,9 +298,10 @@ class Objective:
                     (st1, nb1, d), tan = tangent_fn(st, nb, v)
                 else:
                     st1, nb1, d = value_fn(st, nb, v)
-                if not bool(jnp.any(d.overflow)):
+                ran_out = overflow_mask(d)
+                if not ran_out:
                     break
-                extra, grown = grown_capacity(extra, nb.idx.shape[1]), grown + 1
+                extra, grown = grown_capacity(extra, nb, ran_out), grown + 1
                 if grown > 20:
                     raise CalibrationError(f"steps {k * s_len + 1}..{(k + 1) * s_len}: the neighbour table keeps "
                                            f"overflowing ({nb.idx.shape[1]} slots per row)")

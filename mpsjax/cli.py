@@ -94,7 +94,8 @@ def _cmd_run(args) -> int:
     d = res.diagnostics
     print(f"mpsjax: done in {time.perf_counter() - t0:.1f} s ({res.model.n_particles} particles, "
           f"{len(d['time'])} steps, mean PPE iterations {d['ppe_iterations'].mean():.1f}, "
-          f"max residual {d['ppe_residual'].max():.1e}, neighbour re-allocations {res.reallocations})")
+          f"max residual {d['ppe_residual'].max():.1e}, neighbour re-allocations {res.reallocations}"
+          + (f"; table slots {_slots(res.capacities)}" if res.reallocations and res.capacities else "") + ")")
     if res.slot_growths:
         f, c = res.model.spare
         print(f"mpsjax: the spare slots for particles crossing the resolution border ran out and grew "
@@ -106,6 +107,12 @@ def _cmd_run(args) -> int:
               f"(tank.on_escape = remove; per step in /diagnostics/removed)")
     print(f"mpsjax: wrote {out}/result.h5 and {out}/result.xmf")
     return 0
+
+
+def _slots(caps: dict[str, int]) -> str:
+    """'46 a row, runs of 19, 26 near' for a table's capacities."""
+    names = {"row": "{} a row", "run": "runs of {}", "near": "{} near"}
+    return ", ".join(names[k].format(v) for k, v in caps.items())
 
 
 def _parse_param(text: str) -> tuple[str, list[str]]:

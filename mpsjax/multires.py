@@ -40,6 +40,7 @@ from mpsjax.kernel import lattice_constants
 from mpsjax.neighbors import (
     CellGrid,
     Pairs,
+    Spare,
     StripGrid,
     _squared_distances,
     build_pairs,
@@ -375,7 +376,8 @@ class BorderMapping:
         per_row, rows = jnp.max(n_fict), jnp.sum(n_fict > 0)
         (border_rows,) = jnp.nonzero(n_fict > 0, size=fict_rows, fill_value=n)
         offset = jnp.zeros(n, x.dtype) if previous is None else previous.pnd_offset
-        over = over_c | over_r | over_f | (per_row > fict_row) | (rows > fict_rows)
+        over = (over_c != 0) | over_r | (over_f != 0) | (per_row > fict_row) | (rows > fict_rows)  # one bool: a
+        # re-allocation grows every capacity of the map
         near = None
         if width_near:  # the pairs within the near radius + skin of each row, packed in table order
             radius = jnp.where(jnp.arange(n) < nf, self.radius_near, 2 * self.radius_near)[:, None]
@@ -388,7 +390,7 @@ class BorderMapping:
 
     # ---- NeighborSearch interface -------------------------------------------------------------------------
 
-    def allocate(self, position: jnp.ndarray, extra_capacity: int = 0, active: jnp.ndarray | None = None,
+    def allocate(self, position: jnp.ndarray, extra_capacity: int | Spare = 0, active: jnp.ndarray | None = None,
                  previous: MappedTable | None = None) -> MappedTable:
         """Size every capacity from the map at `position` (host side), with capacity_multiplier and extra slots;
         a re-allocation passes the table it replaces as `previous`, so the map sticks to it as `update` does.
@@ -396,7 +398,7 @@ class BorderMapping:
         Capacities of the band and the cells also cover the region near the border filled at both resolutions
         (the spare slots of a model with conversions fill it as fluid crosses)."""
         x = position - jnp.asarray(self.origin, position.dtype)
-        mult, extra = self.capacity_multiplier, max(0, extra_capacity)
+        mult, extra = self.capacity_multiplier, max(0, Spare.of(extra_capacity).most())
         act = np.ones(len(x), bool) if active is None else np.asarray(active)
         xn = np.asarray(x)
         seen_by_coarse = (np.arange(len(xn)) >= self.n_fine) | np.asarray(jax.jit(self.simplify)(x, jnp.asarray(act)))

@@ -103,6 +103,62 @@ def gather_components(values: jnp.ndarray, idx: jnp.ndarray) -> jnp.ndarray:
     return jnp.stack([gather(values[:, a], idx) for a in range(values.shape[1])])
 
 
+ROW, RUN, NEAR = 1, 2, 4  # overflow bits of a table: a row past its width, a cell or strip run past its capacity,
+#                         a near row past its width (each is grown alone on a re-run: `Spare.grown`)
+ALL_CAPACITIES = ROW | RUN | NEAR
+
+
+def overflow_bits(flag: jnp.ndarray) -> jnp.ndarray:
+    """int32 mask of the capacities that ran out (ROW | RUN | NEAR); a bool flag (jax-md's, the border map's) does
+    not say which, so True counts as all of them."""
+    flag = jnp.asarray(flag)
+    if flag.dtype == jnp.bool_:
+        return jnp.where(flag, ALL_CAPACITIES, 0).astype(jnp.int32)
+    return flag.astype(jnp.int32)
+
+
+@dataclass(frozen=True)
+class Spare:
+    """Slots added to each capacity of a table beyond capacity_multiplier x its densest (negative: fewer; host
+    side): `row` to the row width, `run` to a cell or strip run, `near` to the near rows."""
+
+    row: int = 0
+    run: int = 0
+    near: int = 0
+
+    @classmethod
+    def of(cls, extra: int | Spare) -> Spare:
+        """An int adds the same slots to every capacity."""
+        return extra if isinstance(extra, Spare) else cls(row=int(extra), run=int(extra), near=int(extra))
+
+    def grown(self, overflow: int, table) -> Spare:
+        """The slots after `table` ran out of the capacities in `overflow` (bits): each of those grows by a quarter
+        of its size at least 4, the others stay (the one growth rule of every re-run on overflow)."""
+        width = int(table.idx.shape[-1])
+        run = getattr(table, "cell_capacity", None)
+        near = getattr(table, "near", None)
+        sizes = {"row": width, "run": width if run is None else int(run),
+                 "near": width if near is None else int(near.shape[-1])}
+        bits = {"row": ROW, "run": RUN, "near": NEAR}
+        return Spare(**{k: getattr(self, k) + (max(4, sizes[k] // 4) if int(overflow) & bits[k] else 0)
+                        for k in bits})
+
+    def most(self) -> int:
+        """The largest of the three: what a table with one spare count for every capacity gets."""
+        return max(self.row, self.run, self.near)
+
+
+def capacities(table) -> dict[str, int]:
+    """Slots of a table's rows, and where it has them of its cell or strip runs and near rows (host side): what a
+    run reports after re-allocations."""
+    out = {"row": int(table.idx.shape[-1])}
+    if getattr(table, "cell_capacity", None) is not None:
+        out["run"] = int(table.cell_capacity)
+    if getattr(table, "near", None) is not None:
+        out["near"] = int(table.near.shape[-1])
+    return out
+
+
 @dataclass(frozen=True)
 class NeighborTable:
     """A dense neighbour table built at `reference_position` (mpsjax's `strips` and `cells` backends; fields as
@@ -114,7 +170,7 @@ class NeighborTable:
 
     idx: jnp.ndarray  # (N, K) int32, padded with N
     reference_position: jnp.ndarray  # (N, d) positions the table was built at (search-box coordinates)
-    did_buffer_overflow: jnp.ndarray  # bool: a row had more than K neighbours or a cell more than its capacity
+    did_buffer_overflow: jnp.ndarray  # int32 bits: ROW, RUN (a cell or strip past cell_capacity), NEAR ran out
     cell_capacity: int
     near: jnp.ndarray | None = None  # (N, Kn) the slots of idx within near_cutoff + skin at the build, or None
 
@@ -137,12 +193,12 @@ def _squared_distances(queries: jnp.ndarray, points: jnp.ndarray, cand: jnp.ndar
 
 def near_rows(x: jnp.ndarray, idx: jnp.ndarray, radius: float, width: int):
     """The slots of table `idx` closer than `radius` at positions x, packed in order into `width` slots (jittable);
-    returns (near, overflow). Valid as long as the table is: moves below skin/2 keep every pair that comes within
-    radius - skin inside it."""
+    returns (near, overflow bit NEAR). Valid as long as the table is: moves below skin/2 keep every pair that comes
+    within radius - skin inside it."""
     n = x.shape[0]
     keep = (idx < n) & (_squared_distances(x, x, idx) < radius * radius)
     (near,), total = compact_rows(keep, width, idx, fill=(n,))
-    return near, total > width
+    return near, jnp.where(total > width, NEAR, 0).astype(jnp.int32)
 
 
 @dataclass(frozen=True)
@@ -246,11 +302,11 @@ def _longest_run(grid: StripGrid, x: jnp.ndarray, queries: jnp.ndarray, radius: 
 
 
 def build_strip_table(grid: StripGrid, x: jnp.ndarray, radius: float, capacity: int, width: int):
-    """Neighbour rows within `radius` (self excluded) from column strips; returns (idx, overflow), jittable.
+    """Neighbour rows within `radius` (self excluded) from column strips; returns (idx, overflow bits), jittable.
 
     Particles are sorted by (column, slice); every particle reads `capacity` slots of each of the 5^(d-1) runs
     around it, keeps the candidates closer than `radius` and packs them in order into `width` slots
-    (`compact_rows`). Overflow: a run longer than `capacity` or a row with more than `width` pairs.
+    (`compact_rows`). Overflow: RUN for a run longer than `capacity`, ROW for a row with more than `width` pairs.
     """
     return build_strip_pairs(grid, x, x, radius, capacity, width, self_index=jnp.arange(x.shape[0], dtype=jnp.int32))
 
@@ -277,7 +333,11 @@ def build_strip_pairs(grid: StripGrid, queries: jnp.ndarray, points: jnp.ndarray
     if self_index is not None:
         keep = keep & (cand != self_index[:, None])
     (idx,), total = compact_rows(keep, width, cand, fill=(m,))
-    return idx, (total > width) | (jnp.max(stop - start) > capacity)
+    return idx, _bits(total > width, jnp.max(stop - start) > capacity)
+
+
+def _bits(row: jnp.ndarray, run: jnp.ndarray) -> jnp.ndarray:
+    return jnp.where(row, ROW, 0).astype(jnp.int32) | jnp.where(run, RUN, 0).astype(jnp.int32)
 
 
 def row_counts(keep: jnp.ndarray, block: int = 8) -> jnp.ndarray:
@@ -332,7 +392,8 @@ def densest_count(grid: CellGrid | StripGrid, points: np.ndarray, radius: float,
 
 
 def build_table(grid: CellGrid | StripGrid, x: jnp.ndarray, radius: float, cell_capacity: int, width: int):
-    """Neighbour rows within `radius` (self excluded) by a sorted cell list; returns (idx, overflow), jittable.
+    """Neighbour rows within `radius` (self excluded) by a sorted cell list; returns (idx, overflow bits ROW | RUN),
+    jittable.
 
     Particles are sorted by cell; every particle reads the 3^d cells around its own (`cell_capacity` slots each),
     keeps the candidates closer than `radius`, and the kept ones are packed in order into `width` slots
@@ -382,8 +443,7 @@ def build_pairs(grid: CellGrid | StripGrid, queries: jnp.ndarray, points: jnp.nd
     if query_mask is not None:
         keep = keep & query_mask[:, None]
     (idx,), total = compact_rows(keep, width, cand, fill=(m,))
-    overflow = (total > width) | (jnp.max(stop - start) > cell_capacity)
-    return idx, overflow
+    return idx, _bits(total > width, jnp.max(stop - start) > cell_capacity)
 
 
 # the allocate's builds, compiled once per grid, shape and capacities (the grids hash: static arguments)
@@ -446,24 +506,25 @@ class NeighborSearch:
         )
         return cls(origin=origin, box=box, cutoff=cutoff, skin=skin, capacity_multiplier=capacity_multiplier, fn=fn)
 
-    def allocate(self, position: jnp.ndarray, extra_capacity: int = 0):
-        """Build a first table on the host, sized capacity_multiplier x the densest row (+ extra_capacity)."""
+    def allocate(self, position: jnp.ndarray, extra_capacity: int | Spare = 0):
+        """Build a first table on the host, each capacity sized capacity_multiplier x its densest (+ its spare slots,
+        `Spare`; an int adds the same to all)."""
         x = position - jnp.asarray(self.origin, position.dtype)
+        spare = Spare.of(extra_capacity)
         if self.grid is None:
-            return self.fn.allocate(x, extra_capacity=extra_capacity)
+            return self.fn.allocate(x, extra_capacity=spare.most())
         radius = self.cutoff + self.skin
         densest = densest_count(self.grid, np.asarray(x), radius)
-        cell_cap = max(1, int(np.ceil(densest * self.capacity_multiplier))
-                       + max(0, extra_capacity))
+        cell_cap = max(1, int(np.ceil(densest * self.capacity_multiplier)) + max(0, spare.run))
 
         def build(width: int):  # jitted: op by op, the build compiles some 140 small programs (8 s at 8 904)
             return _build_table_jit(self.grid, x, radius, cell_cap, width)
 
-        def sized(probe: jnp.ndarray, most: int) -> int:  # slots for the densest row of a roomy probe table
+        def sized(probe: jnp.ndarray, most: int, extra: int) -> int:  # slots for the densest row of a roomy probe
             densest = int(np.max(np.sum(np.asarray(probe) < x.shape[0], axis=1)))
-            return max(1, min(most, int(densest * self.capacity_multiplier) + extra_capacity))
+            return max(1, min(most, int(densest * self.capacity_multiplier) + extra))
 
-        idx, overflow = build(sized(build(cell_cap * len(self.grid.shifts))[0], x.shape[0] - 1))
+        idx, overflow = build(sized(build(cell_cap * len(self.grid.shifts))[0], x.shape[0] - 1, spare.row))
         near = None
         if self.near_cutoff is not None:
             r_near = self.near_cutoff + self.skin
@@ -471,7 +532,7 @@ class NeighborSearch:
             def pack(width: int):
                 return _near_rows_jit(x, idx, r_near, width)
 
-            near, short = pack(sized(pack(idx.shape[1])[0], idx.shape[1]))
+            near, short = pack(sized(pack(idx.shape[1])[0], idx.shape[1], spare.near))
             overflow = overflow | short
         return NeighborTable(idx=idx, reference_position=x, did_buffer_overflow=overflow, cell_capacity=cell_cap,
                              near=near)

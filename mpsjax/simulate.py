@@ -14,6 +14,7 @@ import numpy as np
 from mpsjax.config import Config, to_yaml
 from mpsjax.model import Model, Params, ParticleState, build_model, grow_slots
 from mpsjax.multires import grow_table
+from mpsjax.neighbors import ALL_CAPACITIES, Spare, capacities
 from mpsjax.step import StepDiagnostics, make_run_chunk
 
 
@@ -33,6 +34,7 @@ class RunResult:
     reallocations: int
     path: Path | None = None
     slot_growths: int = 0  # times a multiresolution model got more spare slots (`more_slots`)
+    capacities: dict[str, int] | None = None  # the last table's capacities (`neighbors.capacities`)
 
 
 def _plan(cfg: Config) -> tuple[int, int]:
@@ -134,7 +136,8 @@ def run(cfg: Config, out_dir: str | Path | None = None, progress: Callable | Non
     diag = {k: np.concatenate([d[k] for d in all_diags]) for k in all_diags[0]} if all_diags else {}
     probes_out = {name: diag["probes"][:, i] for i, name in enumerate(model.probes.names)} if diag else {}
     return RunResult(model=model, state=state, diagnostics=diag, probes=probes_out, wall_time=wall,
-                     reallocations=runner.reallocations, path=path, slot_growths=runner.growths)
+                     reallocations=runner.reallocations, path=path, slot_growths=runner.growths,
+                     capacities=capacities(nbrs))
 
 
 CHUNK_STEPS = 64  # steps one compiled chunk of `mpsjax run` holds (`step.make_run_chunk`): the same program for
@@ -221,34 +224,47 @@ def more_slots(model: Model, state: ParticleState, nbrs, short: int, batch_axes:
     return new, grown, grow_table(nbrs, ins, model.park, model.search.origin, batch_axes)
 
 
-MAX_REALLOCATIONS = 10  # growths of one table in a row before a run stops: each adds a quarter of its width
+MAX_REALLOCATIONS = 10  # growths of one table in a row before a run stops: each adds a quarter of a capacity
 
 
 def run_growing(fn: Callable, model: Model, state: ParticleState, nbrs, params: Params,
                 where: str = "") -> tuple[object, tuple, int]:
     """`fn(state, nbrs, params)` (a jitted chunk or step), re-run from its start with a larger table at `state`
-    while any of its steps overflowed, so that nothing is ever silently wrong.
+    while any of its steps overflowed, so that nothing is ever silently wrong; only the capacities that ran out
+    grow (`grown_capacity`).
 
     Returns the table it ran with, `fn`'s outputs and the re-allocations it took; the one re-run loop of
     `mpsjax run` and the step-by-step tools."""
-    extra = 0
+    extra = Spare()
     for grown in range(MAX_REALLOCATIONS + 1):
         out = fn(state, nbrs, params)
-        if not np.asarray(out[2].overflow).any():
+        ran_out = overflow_mask(out[2])
+        if not ran_out:
             return nbrs, out, grown
-        extra = grown_capacity(extra, nbrs.idx.shape[1])
+        extra = grown_capacity(extra, nbrs, ran_out)
         nbrs = allocate_neighbors(model, state, extra, previous=nbrs)
     raise SimulationError(f"{where or 'a chunk'}: the neighbour table keeps overflowing after {MAX_REALLOCATIONS} "
                           f"re-allocations in a row ({nbrs.idx.shape[1]} slots per row)")
 
 
-def grown_capacity(extra: int, width: int) -> int:
-    """`extra` slots per row after one more overflow of a table `width` slots wide: a quarter more, at least 4
-    (the one growth rule of every re-run on overflow: runs, sweeps, calibration, the tools)."""
-    return extra + max(4, width // 4)
+def overflow_mask(diags: StepDiagnostics, steps: np.ndarray | None = None) -> int:
+    """Bits of the table capacities that ran out in any step of a chunk (`neighbors.ROW` | RUN | NEAR), 0 for
+    none; `steps` masks the steps that count (a batched chunk's idle ones do not)."""
+    bits = np.asarray(diags.overflow).astype(np.int64)
+    if steps is not None:
+        bits = np.where(steps, bits, 0)
+    return int(np.bitwise_or.reduce(bits.ravel(), initial=0))
 
 
-def allocate_neighbors(model: Model, state: ParticleState, extra_capacity: int = 0, previous: object | None = None):
+def grown_capacity(extra: int | Spare, table, overflow: int = ALL_CAPACITIES) -> Spare:
+    """Spare slots after `table` ran out of the capacities in `overflow` (bits; default all): each of those grows by
+    a quarter of its size, at least 4, the others keep theirs (the one growth rule of every re-run on overflow:
+    runs, sweeps, calibration, the tools). A border map says no more than that it overflowed: all grow."""
+    return Spare.of(extra).grown(overflow, table)
+
+
+def allocate_neighbors(model: Model, state: ParticleState, extra_capacity: int | Spare = 0,
+                       previous: object | None = None):
     """The first neighbour table (or border map) of a state, on the host; spare slots of a multiresolution
     model are left out, and a border map re-allocated from `previous` (the table at `state`) sticks to it."""
     if model.multires:

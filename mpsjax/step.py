@@ -22,6 +22,7 @@ from mpsjax import multigrid, multires, ppe
 from mpsjax.collision import collide
 from mpsjax.geometry import DUMMY, FLUID
 from mpsjax.model import Model, Params, ParticleState
+from mpsjax.neighbors import overflow_bits
 from mpsjax.operators import corrective_matrix, divergence, gradient, laplacian, neighbour_count, number_density
 from mpsjax.shifting import displacement as shifting_displacement
 
@@ -40,7 +41,7 @@ class StepDiagnostics:
     escaped: jnp.ndarray  # number of fluid particles outside the domain
     removed: jnp.ndarray  # fluid particles thrown out of the top and removed at this step (tank.on_escape)
     finite: jnp.ndarray  # all positions and pressures finite
-    overflow: jnp.ndarray  # neighbour list overflowed at this step
+    overflow: jnp.ndarray  # int32 bits of the table capacities that ran out at this step (`neighbors.ROW` | ...)
     worst: jnp.ndarray  # index of the first escaped or non-finite particle (0 if none)
     worst_position: jnp.ndarray  # (d,) its position
     probes: jnp.ndarray  # (n_probes,)
@@ -326,7 +327,7 @@ def make_substages(model: Model) -> Stages:
             max_speed=jnp.sqrt(jnp.max(jnp.sum(jnp.where(moving[:, None], velocity**2, 0.0), axis=1))),
             escaped=jnp.sum(outside), removed=jnp.sum(removed),
             finite=jnp.all(jnp.isfinite(position)) & jnp.all(jnp.isfinite(p)),
-            overflow=nbrs.did_buffer_overflow != 0, worst=worst, worst_position=position[worst],
+            overflow=overflow_bits(nbrs.did_buffer_overflow), worst=worst, worst_position=position[worst],
             probes=probes.evaluate(position, p, jnp.where(live(state), kind, DUMMY), params.gravity, rho),
             converted=jnp.asarray(0), out_of_slots=jnp.asarray(0, jnp.int32),
         )

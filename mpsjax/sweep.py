@@ -32,6 +32,7 @@ import yaml
 from mpsjax.config import PARAM_KEYS, Config, ConfigError, load_config, to_yaml
 from mpsjax.metrics import score_pressure
 from mpsjax.model import Model, Params, build_model, make_params
+from mpsjax.neighbors import Spare
 from mpsjax.simulate import (
     MAX_REALLOCATIONS,
     SimulationError,
@@ -43,6 +44,7 @@ from mpsjax.simulate import (
     grown_capacity,
     more_slots,
     open_writer,
+    overflow_mask,
     run,
     slots_short,
 )
@@ -234,7 +236,7 @@ class _Batch:
         self.slots: list[int] = []
         self.states = self.nbrs = self.params = None
         self._init = (state, nbrs)
-        self.extra = 0
+        self.extra = Spare()
         self.reallocations = 0
         self._rebuild = jax.jit(jax.vmap(model.search.rebuild))  # multiresolution: (x, map, active)
 
@@ -265,22 +267,22 @@ class _Batch:
         in_a_row = 0
         while True:
             out = chunk_for(self.model)(self.states, self.nbrs, self.params, act)
-            overflow = (np.asarray(out[2].overflow) & live).any(axis=0)
+            ran_out = overflow_mask(out[2], live)
             short = slots_short(self.model, out[2], live)
-            if not overflow.any() and not (short and in_a_row < MAX_REALLOCATIONS):
+            if not ran_out and not (short and in_a_row < MAX_REALLOCATIONS):
                 return out
-            if not overflow.any():
+            if not ran_out:
                 self.model, states, nbrs = more_slots(self.model, self.states, self.nbrs, short, batch_axes=1)
                 self.states, self.nbrs = self.place(states), self.place(nbrs)
                 self._rebuild = jax.jit(jax.vmap(self.model.search.rebuild))
                 in_a_row += 1
                 continue
             width = self.nbrs.idx.shape[-1]
-            self.extra = grown_capacity(self.extra, width)
+            self.extra = grown_capacity(self.extra, self.nbrs, ran_out)
             self.reallocations += 1
-            if self.extra > 50 * width:
+            if self.extra.most() > 50 * width:
                 raise SimulationError("neighbour list keeps overflowing in the batched sweep")
-            row = int(np.argmax(overflow))
+            row = int(np.argmax(((np.asarray(out[2].overflow) != 0) & live).any(axis=0)))  # a member that ran out
             template = allocate_neighbors(self.model, _row(self.states, row), self.extra,
                                           previous=_row(self.nbrs, row) if self.model.multires else None)
             tables = self.place(_stack([template] * len(self.slots)))

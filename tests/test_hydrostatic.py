@@ -52,10 +52,13 @@ def test_neighbour_overflow_is_detected_and_the_chunk_rerun():
 
     cfg = _case("P-PND-DF", **{"neighbors.capacity_multiplier": 1.0, "time.end": 0.3})
     model, state, _ = build_model(cfg)
-    grown = grown_capacity(0, allocate_neighbors(model, state, -12).idx.shape[1])
+    # in its first chunk the tight table runs out of all three capacities (its rows and near rows at once, a strip
+    # run as the column moves), so all three grow
+    grown = grown_capacity(0, allocate_neighbors(model, state, -12))
     tight = run(cfg, extra_capacity=-12)
     roomy = run(cfg, extra_capacity=grown)
     assert tight.reallocations >= 1 and roomy.reallocations == 0
+    assert tight.capacities == roomy.capacities and set(tight.capacities) == {"row", "run", "near"}
     assert not tight.diagnostics["overflow"].any()
     np.testing.assert_allclose(tight.probes["bottom"], roomy.probes["bottom"], rtol=1e-6, atol=1e-3)
 
@@ -85,3 +88,32 @@ def test_a_table_that_keeps_overflowing_stops_the_run_with_a_clear_message():
     nbrs = allocate_neighbors(model, state)
     used, _, grown = run_growing(fine, model, state, nbrs, params)
     assert grown == 0 and used is nbrs
+
+
+@pytest.mark.parametrize("bit", ["ROW", "RUN", "NEAR"])
+def test_a_chunk_re_run_grows_only_the_capacity_its_steps_ran_out_of(bit):
+    """The re-run loop reads which capacity ran out from the steps' overflow bits and grows that one alone: the
+    other capacities of the new table are those of a first allocation at the same state."""
+    from types import SimpleNamespace
+
+    from mpsjax import neighbors
+    from mpsjax.model import build_model
+    from mpsjax.simulate import allocate_neighbors, run_growing
+
+    model, state, params = build_model(_case("P-PND-DF"))
+    flag = getattr(neighbors, bit)
+    seen = []
+
+    def overflows_once(st, nb, p):
+        seen.append(nb)
+        return st, nb, SimpleNamespace(overflow=np.array([0, flag if len(seen) == 1 else 0, 0], np.int32))
+
+    first = allocate_neighbors(model, state)
+    used, _, grown = run_growing(overflows_once, model, state, first, params)
+    assert grown == 1 and used is seen[-1] and used.near is not None
+    sizes = {b: (t.idx.shape[1], t.cell_capacity, t.near.shape[1]) for b, t in (("before", first), ("after", used))}
+    changed = [k for k, (a, b) in zip(("ROW", "RUN", "NEAR"), zip(*sizes.values(), strict=True), strict=True)
+               if a != b]
+    assert changed == [bit]
+    k = ("ROW", "RUN", "NEAR").index(bit)
+    assert sizes["after"][k] >= sizes["before"][k] + 4

@@ -76,7 +76,7 @@ def test_strips_backend_finds_every_pair_within_the_radius_and_no_other(models, 
 
 
 def test_strips_backend_flags_a_full_strip_or_a_full_row(models, strips):
-    from mpsjax.neighbors import _strip_counts, build_strip_table
+    from mpsjax.neighbors import NEAR, ROW, RUN, Spare, _strip_counts, build_strip_table
 
     _, _, state = models
     search = strips.search
@@ -85,6 +85,8 @@ def test_strips_backend_flags_a_full_strip_or_a_full_row(models, strips):
     exact = dataclasses.replace(search, capacity_multiplier=1.0)
     assert not bool(exact.allocate(state.position).did_buffer_overflow)
     assert bool(exact.allocate(state.position, extra_capacity=-1).did_buffer_overflow)  # a strip or row one short
+    assert int(exact.allocate(state.position, Spare(row=-1)).did_buffer_overflow) == ROW  # the row alone
+    assert int(exact.allocate(state.position, Spare(near=-1)).did_buffer_overflow) == NEAR
     fluid = np.nonzero(strips.kind == 0)[0]
     column = state.position.at[fluid[:60], 0].set(0.05)  # 60 particles crowded into one column
     assert bool(search.rebuild(column, roomy).did_buffer_overflow)
@@ -94,7 +96,7 @@ def test_strips_backend_flags_a_full_strip_or_a_full_row(models, strips):
     radius = search.cutoff + search.skin
     longest = _strip_counts(search.grid, x, radius)
     assert not bool(build_strip_table(search.grid, x, radius, longest, n - 1)[1])
-    assert bool(build_strip_table(search.grid, x, radius, longest - 1, n - 1)[1])
+    assert int(build_strip_table(search.grid, x, radius, longest - 1, n - 1)[1]) == RUN
 
 
 def test_strip_pairs_of_other_points_leave_out_ineligible_points_and_masked_queries(models, strips):
@@ -138,6 +140,8 @@ def test_table_is_kept_for_small_moves_and_rebuilt_for_large_ones(models):
 
 
 def test_overflow_is_flagged_for_a_full_row_or_a_full_cell(models):
+    from mpsjax.neighbors import ROW, RUN, Spare
+
     cells, _, state = models
     search = cells.search
     roomy = search.allocate(state.position)
@@ -146,12 +150,12 @@ def test_overflow_is_flagged_for_a_full_row_or_a_full_cell(models):
     exact = dataclasses.replace(search, capacity_multiplier=1.0)
     assert exact.allocate(state.position).idx.shape[1] == densest
     assert not bool(exact.rebuild(state.position, exact.allocate(state.position)).did_buffer_overflow)
-    tight = exact.allocate(state.position, extra_capacity=-1)  # one slot short of the densest row
-    assert bool(tight.did_buffer_overflow)
-    assert bool(exact.rebuild(state.position, tight).did_buffer_overflow)
+    tight = exact.allocate(state.position, extra_capacity=Spare(row=-1))  # one slot short of the densest row
+    assert int(tight.did_buffer_overflow) == ROW  # which capacity ran out, so that a re-run grows that one alone
+    assert int(exact.rebuild(state.position, tight).did_buffer_overflow) == ROW
     fluid = np.nonzero(cells.kind == 0)[0]
     crowded = state.position.at[fluid[:200]].set(jnp.asarray([0.05, 0.05]) + 1e-4 * jnp.arange(200)[:, None])
-    assert bool(search.rebuild(crowded, roomy).did_buffer_overflow)
+    assert int(search.rebuild(crowded, roomy).did_buffer_overflow) & RUN
 
 
 def test_compact_rows_packs_kept_entries_in_order_and_reports_the_largest_count():
@@ -224,6 +228,8 @@ def test_near_table_follows_the_table_and_keeps_every_close_pair_until_the_rebui
 
 
 def test_overflow_of_the_near_table_is_flagged(models):
+    from mpsjax.neighbors import NEAR
+
     cells, _, state = models
     search = cells.search
     nb = search.allocate(state.position)
@@ -232,7 +238,30 @@ def test_overflow_of_the_near_table_is_flagged(models):
     exact = dataclasses.replace(search, capacity_multiplier=1.0)
     assert exact.allocate(state.position).near.shape[1] == densest
     short = nb.set(near=nb.near[:, : densest - 1])
-    assert bool(search.rebuild(state.position, short).did_buffer_overflow)
+    assert int(search.rebuild(state.position, short).did_buffer_overflow) == NEAR
+
+
+@pytest.mark.parametrize("short", ["row", "near"])
+def test_a_re_allocation_grows_only_the_capacity_that_ran_out(models, short):
+    """A table one slot short in its rows (or its near rows) flags that capacity alone; the growth rule then adds a
+    quarter of it (at least 4) there and leaves the other capacities as a first allocation sizes them."""
+    from mpsjax.neighbors import NEAR, ROW, Spare
+    from mpsjax.simulate import grown_capacity
+
+    cells, _, state = models
+    exact = dataclasses.replace(cells.search, capacity_multiplier=1.0)
+    fit = exact.allocate(state.position)
+    tight = exact.allocate(state.position, Spare(**{short: -1}))
+    assert int(tight.did_buffer_overflow) == {"row": ROW, "near": NEAR}[short]
+    grown = grown_capacity(0, tight, int(tight.did_buffer_overflow))
+    width, near_width = tight.idx.shape[1], tight.near.shape[1]
+    assert grown == Spare(**{short: max(4, (width if short == "row" else near_width) // 4)})
+    again = exact.allocate(state.position, grown)
+    assert not bool(again.did_buffer_overflow) and again.cell_capacity == fit.cell_capacity
+    assert again.idx.shape[1] == fit.idx.shape[1] + grown.row
+    assert again.near.shape[1] == fit.near.shape[1] + grown.near
+    everything = grown_capacity(0, tight)  # a flag that does not say which (jax-md's, the border map's): all grow
+    assert min(everything.row, everything.run, everything.near) >= 4
 
 
 def test_step_with_the_near_table_equals_the_step_without():

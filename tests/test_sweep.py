@@ -129,7 +129,8 @@ def test_batched_neighbour_overflow_is_re_run_not_ignored():
 
     base = dict(BASE, time={"dt": 5e-4, "end": 0.05, "output_every": 0.025})
     model, state, _ = build_model(load_config(base))
-    grown = grown_capacity(0, allocate_neighbors(model, state, -20).idx.shape[1])
+    first = allocate_neighbors(model, state, -20)
+    grown = grown_capacity(0, first, int(first.did_buffer_overflow))  # what ran out grows
     tight = sweep(base, "pressure.c_s", [1.5, 3.0], extra_capacity=-20)
     roomy = sweep(base, "pressure.c_s", [1.5, 3.0], extra_capacity=grown)
     assert tight.reallocations >= 1 and roomy.reallocations == 0
