@@ -258,3 +258,10 @@ def test_compile_cache_is_written_and_reused(tmp_path):
         pressures.append(read_snapshot(out / "result.h5", -1)["pressure"])
     assert sorted(p.name for p in cache.iterdir()) == entries  # the second run compiled nothing new worth keeping
     np.testing.assert_array_equal(pressures[0], pressures[1])
+
+
+def test_done_line_names_each_table_capacity_after_re_allocations():
+    from mpsjax.cli import _slots
+
+    assert _slots({"row": 46, "run": 19, "near": 26}) == "46 a row, runs of 19, 26 near"
+    assert _slots({"row": 40}) == "40 a row"  # a border map or jax-md table has rows alone
