@@ -71,10 +71,10 @@ def corrective_matrix(pairs: Pairs, weights: jnp.ndarray, n0: float) -> jnp.ndar
     Rows whose C_i is near singular (fewer than d independent neighbour directions) get the identity.
     """
     dim = pairs.xij.shape[0]
-    s = weights / jnp.where(pairs.valid, pairs.r * pairs.r, 1.0)  # w_ij / r_ij^2: e e^T w = x x^T w / r^2
-    upper = {(a, b): jnp.sum(s * pairs.xij[a] * pairs.xij[b], axis=1) for a in range(dim) for b in range(a, dim)}
-    c = (dim / n0) * jnp.stack([jnp.stack([upper[min(a, b), max(a, b)] for b in range(dim)], -1)
-                                for a in range(dim)], -2)  # (N, d, d), symmetric: d(d+1)/2 sums over the pairs
+    e = pairs.xij / jnp.where(pairs.valid, pairs.r, 1.0)[None]
+    we = weights[None] * e
+    c = (dim / n0) * jnp.stack([jnp.stack([jnp.sum(we[a] * e[b], axis=1) for b in range(dim)], -1)
+                                for a in range(dim)], -2)  # (N, d, d)
     eye = jnp.broadcast_to(jnp.eye(dim, dtype=c.dtype), c.shape)
     if dim == 2:  # closed form: batched LAPACK calls on 2x2 blocks cost more than the whole operator
         det = c[:, 0, 0] * c[:, 1, 1] - c[:, 0, 1] * c[:, 1, 0]
