@@ -4,7 +4,9 @@
 
 Runs the case to `--warm` s (`simulate.run`), then times, each jitted alone on that state (median of
 `--repeat` calls, compile excluded): the four stages of `step.make_substages` and, inside them, the pair
-geometry at r*, PND, neighbour count, divergence, collision, a forced neighbour rebuild (and apart, the cell
+geometry at r*, PND, neighbour count, divergence, collision (PND, divergence and collision on the near sub-table
+where the model has one, as the step reads them; `prepare/near geometry` its pair geometry), a forced
+neighbour rebuild (and apart, the cell
 table and the near sub-table), the multigrid hierarchy build, one V-cycle, one PPE matrix-vector product and one
 bare gather over the neighbour table, and the V-cycle with a `Coupling` (one fine product fewer) and the
 coupling's own cost. `benchmarks/run.py` gives the stage table per size; this script
@@ -68,12 +70,15 @@ def main() -> None:
     t("solve", st.solve, state, prob)
     t("correct", lambda s, pb, p, i, n: st.correct(s, pb, p, i, n, params), state, prob, p, info, nb)
     t("prepare/pair geometry", model.search.pairs, pred.r_star, nb)
-    t("prepare/PND", lambda q: number_density(q.weight(model.c_pnd.re)), ps)
+    pn = ps if prob.near is None else prob.near  # the short-range operators read the near sub-table
+    if prob.near is not None:
+        t("prepare/near geometry", model.search.near_pairs, pred.r_star, nb)
+    t("prepare/PND", lambda q: number_density(q.weight(model.c_pnd.re)), pn)
     t("prepare/neighbour count", lambda q: neighbour_count(q, model.c_lap.re), ps)
     t("prepare/divergence", lambda u, q: divergence(u, q, q.weight(model.c_grad.re), model.c_grad.n0),
-      pred.u_star, ps)
+      pred.u_star, pn)
     t("prepare/collision", lambda u, q: collide(u, q, fluid, col.distance * model.l0, col.restitution, 1.0),
-      pred.u_star, ps)
+      pred.u_star, pn)
     search = model.search
     t("neighbour rebuild", search.rebuild, pred.r_star, nbrs)
     if search.grid is not None:  # the cells builder: the table itself, then the near sub-table from it
