@@ -42,7 +42,7 @@ def count(args) -> None:
 
     from mpsjax.config import load_config
     from mpsjax.model import build_model
-    from mpsjax.simulate import allocate_neighbors, grown_capacity
+    from mpsjax.simulate import allocate_neighbors, any_bits, grown_capacity
     from mpsjax.step import make_step
 
     spacing = [] if args.l0 is None else [f"particle_spacing={args.l0}"]
@@ -62,8 +62,8 @@ def count(args) -> None:
     for _ in range(n_blocks):
         (new_state, new_nbrs), (rebuilt, overflow, converted) = block(state, nbrs)
         extra = 0
-        while bool(overflow.any()):  # re-run the block with a larger table, as `simulate.run` does
-            extra = grown_capacity(extra, nbrs.idx.shape[1])
+        while ran_out := any_bits(overflow):  # re-run the block with a larger table, as `simulate.run` does
+            extra = grown_capacity(extra, nbrs, ran_out)
             nbrs = allocate_neighbors(model, state, extra, previous=nbrs)
             (new_state, new_nbrs), (rebuilt, overflow, converted) = block(state, nbrs)
         state, nbrs = new_state, new_nbrs

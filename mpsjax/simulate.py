@@ -209,12 +209,15 @@ def _healthy(diags: StepDiagnostics) -> bool:
 def slots_short(model: Model, diags: StepDiagnostics, steps: np.ndarray | None = None) -> int:
     """Which spare slots a multiresolution chunk ran out of (`multires.SHORT_FINE` | `SHORT_COARSE`), 0 for none;
     `steps` masks the steps that count (a batched chunk's idle ones do not)."""
-    if not model.multires:
-        return 0
-    short = np.asarray(diags.out_of_slots)
+    return any_bits(diags.out_of_slots, steps) if model.multires else 0
+
+
+def any_bits(values: np.ndarray, steps: np.ndarray | None = None) -> int:
+    """Bitwise OR of per-step flag bits on the host, over the steps `steps` marks (default all)."""
+    bits = np.asarray(values).astype(np.int64)
     if steps is not None:
-        short = np.where(steps, short, 0)
-    return int(np.bitwise_or.reduce(short.ravel().astype(np.int64)))
+        bits = np.where(steps, bits, 0)
+    return int(np.bitwise_or.reduce(bits.ravel(), initial=0))
 
 
 def more_slots(model: Model, state: ParticleState, nbrs, short: int, batch_axes: int = 0):
@@ -250,10 +253,7 @@ def run_growing(fn: Callable, model: Model, state: ParticleState, nbrs, params: 
 def overflow_mask(diags: StepDiagnostics, steps: np.ndarray | None = None) -> int:
     """Bits of the table capacities that ran out in any step of a chunk (`neighbors.ROW` | RUN | NEAR), 0 for
     none; `steps` masks the steps that count (a batched chunk's idle ones do not)."""
-    bits = np.asarray(diags.overflow).astype(np.int64)
-    if steps is not None:
-        bits = np.where(steps, bits, 0)
-    return int(np.bitwise_or.reduce(bits.ravel(), initial=0))
+    return any_bits(diags.overflow, steps)
 
 
 def grown_capacity(extra: int | Spare, table, overflow: int = ALL_CAPACITIES) -> Spare:
