@@ -5,11 +5,10 @@
 Runs the case to `--warm` s (`simulate.run`), then times, each jitted alone on that state (median of
 `--repeat` calls, compile excluded): the four stages of `step.make_substages` and, inside them, the pair
 geometry at r*, PND, neighbour count, divergence, collision (PND, divergence and collision on the near sub-table
-where the model has one, as the step reads them; `prepare/near geometry` its pair geometry), a forced
-neighbour rebuild (and apart, the cell
-table and the near sub-table), the multigrid hierarchy build, one V-cycle, one PPE matrix-vector product and one
-bare gather over the neighbour table, and the V-cycle with a `Coupling` (one fine product fewer) and the
-coupling's own cost. `benchmarks/run.py` gives the stage table per size; this script
+where the model has one, as the step reads them; `prepare/near geometry` its pair geometry), a forced neighbour
+rebuild (and apart, the cell table and the near sub-table), the multigrid hierarchy build, one V-cycle, one PPE
+matrix-vector product and one bare gather over the neighbour table, and the V-cycle with a `Coupling` (one fine
+product fewer) and the coupling's own cost. `benchmarks/run.py` gives the stage table per size; this script
 splits the stages of one size. Prints and writes DIR/stage_breakdown.json.
 """
 

@@ -376,8 +376,8 @@ class BorderMapping:
         per_row, rows = jnp.max(n_fict), jnp.sum(n_fict > 0)
         (border_rows,) = jnp.nonzero(n_fict > 0, size=fict_rows, fill_value=n)
         offset = jnp.zeros(n, x.dtype) if previous is None else previous.pnd_offset
-        over = (over_c != 0) | over_r | (over_f != 0) | (per_row > fict_row) | (rows > fict_rows)  # one bool: a
-        # re-allocation grows every capacity of the map
+        # one bool, not bits per capacity: a re-allocation grows every capacity of the map
+        over = (over_c != 0) | over_r | (over_f != 0) | (per_row > fict_row) | (rows > fict_rows)
         near = None
         if width_near:  # the pairs within the near radius + skin of each row, packed in table order
             radius = jnp.where(jnp.arange(n) < nf, self.radius_near, 2 * self.radius_near)[:, None]

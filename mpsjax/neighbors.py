@@ -134,14 +134,10 @@ class Spare:
     def grown(self, overflow: int, table) -> Spare:
         """The slots after `table` ran out of the capacities in `overflow` (bits): each of those grows by a quarter
         of its size at least 4, the others stay (the one growth rule of every re-run on overflow)."""
-        width = int(table.idx.shape[-1])
-        run = getattr(table, "cell_capacity", None)
-        near = getattr(table, "near", None)
-        sizes = {"row": width, "run": width if run is None else int(run),
-                 "near": width if near is None else int(near.shape[-1])}
+        sizes = capacities(table)  # a table without runs or near rows grows those by its row width
         bits = {"row": ROW, "run": RUN, "near": NEAR}
-        return Spare(**{k: getattr(self, k) + (max(4, sizes[k] // 4) if int(overflow) & bits[k] else 0)
-                        for k in bits})
+        return Spare(**{k: getattr(self, k) + (max(4, sizes.get(k, sizes["row"]) // 4) if int(overflow) & b else 0)
+                        for k, b in bits.items()})
 
     def most(self) -> int:
         """The largest of the three: what a table with one spare count for every capacity gets."""
