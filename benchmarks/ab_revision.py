@@ -1,11 +1,13 @@
 """Before/after timing of a change, in one process: the step of the working tree against the same step with one
-module taken from a git revision (--rev, --module), with one function replaced (--before-attr) or with config
-overrides (--after-set) or with a model variant (--before-model), interleaved, from the same flowing state.
+module taken from a git revision (--rev, --module), with one function replaced (--before-attr), with config
+overrides (--after-set), with a model variant (--before-model) or compiled with XLA options (--after-option),
+interleaved, from the same flowing state.
 
     python benchmarks/ab_revision.py --rev HEAD --module multigrid --l0 0.005 --warm 0.3 --steps 80 --rounds 4
     python benchmarks/ab_revision.py --after-set multigrid.precision=float32 --l0 0.005
     python benchmarks/ab_revision.py --before-attr neighbors.row_counts=table_build:_cumsum --l0 0.005
     python benchmarks/ab_revision.py --before-model ab_variants:multigrid_over_the_domain --l0 0.005
+    python benchmarks/ab_revision.py --after-option xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_CONCURRENCY_OPTIMIZED
 
 The module at REV (`git show REV:mpsjax/MODULE.py`) is loaded under its own name and swapped into every mpsjax
 module that refers to it, or to a function imported from it, while variant "before" is traced, and the methods of
@@ -130,6 +132,17 @@ def replaced(spec: str):
         setattr(mod, name, current)
 
 
+def _option(text: str) -> tuple[str, bool | int | str]:
+    """'KEY=VALUE' of --after-option: true/false as bools, integers as ints, anything else as the string."""
+    key, _, value = text.partition("=")
+    if value.lower() in ("true", "false"):
+        return key, value.lower() == "true"
+    try:
+        return key, int(value)
+    except ValueError:
+        return key, value
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rev", default=None, help="git revision of the 'before' module")
@@ -142,6 +155,9 @@ def main() -> None:
     ap.add_argument("--before-model", default=None, metavar="SCRIPT:NAME",
                     help="trace 'before' with the model that NAME of benchmarks/SCRIPT.py makes of the working tree's "
                          "(a model-build change), e.g. ab_variants:multigrid_over_the_domain")
+    ap.add_argument("--after-option", action="append", default=[], metavar="XLA_OPTION=VALUE",
+                    help="compile 'after' with this XLA debug option (jit's compiler_options, per executable), e.g. "
+                         "xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_CONCURRENCY_OPTIMIZED")
     ap.add_argument("config", nargs="?", default=None, help="case (default: the Lobovsky dam break)")
     ap.add_argument("--l0", type=float, default=0.005)
     ap.add_argument("--warm", type=float, default=0.3, help="simulated seconds before the timing (s)")
@@ -151,9 +167,12 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if (args.rev is None) != (args.module is None) or (args.rev is None and not args.after_set
-                                                        and args.before_attr is None and args.before_model is None):
+                                                        and args.before_attr is None and args.before_model is None
+                                                        and not args.after_option):
         raise SystemExit("give --rev and --module (a module at a revision), --after-set (a config variant), "
-                         "--before-attr (a function replaced) or --before-model (a model variant)")
+                         "--before-attr (a function replaced), --before-model (a model variant) or --after-option "
+                         "(XLA options)")
+    options = dict(_option(o) for o in args.after_option)
     cfg = load_config(args.config, [f"particle_spacing={args.l0}", f"time.end={args.warm}", *args.set])
     warm = run(cfg)
     model, state = warm.model, warm.state
@@ -179,7 +198,8 @@ def main() -> None:
                                                                                           model.dtype))
         mg = revision if args.module == "multigrid" else multigrid
         states["before"] = dataclasses.replace(state, preconditioner=mg.placeholder(model.multigrid, n, model.dtype))
-    after = jax.jit(make_chunk(model_after, args.steps)).lower(states["after"], nbrs_after, params).compile()
+    after = jax.jit(make_chunk(model_after, args.steps)).lower(states["after"], nbrs_after, params).compile(
+        compiler_options=options or None)
     old = nullcontext() if revision is None else swapped(args.module, revision)
     with old, (nullcontext() if args.before_attr is None else replaced(args.before_attr)):
         before = jax.jit(make_chunk(model, args.steps)).lower(states["before"], nbrs, params).compile()
@@ -205,7 +225,7 @@ def main() -> None:
     res = {"date": date.today().isoformat(), "machine": f"{platform.machine()} {platform.processor()}".strip(),
            "devices": jax.local_device_count(), "cores": os.cpu_count(), "memory": hugepages.describe(),
            "rev": args.rev, "module": args.module, "after_set": args.after_set, "before_attr": args.before_attr,
-           "before_model": args.before_model,
+           "before_model": args.before_model, "after_options": options,
            "l0": args.l0,
            "n_particles": model.n_particles, "warm_s": args.warm, "steps": args.steps,
            "ms_per_step": {k: v for k, v in times.items()},
