@@ -29,7 +29,7 @@ import yaml  # noqa: E402
 from mpsjax.config import load_config  # noqa: E402
 from mpsjax.geometry import FLUID  # noqa: E402
 from mpsjax.io import read_result, read_snapshot  # noqa: E402
-from mpsjax.kernel import lattice_constants  # noqa: E402
+from mpsjax.kernel import lattice_constants, weight  # noqa: E402
 from mpsjax.metrics import load_lobovsky_sensor1  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -43,7 +43,7 @@ def corner_pnd(path: str, corner: float, tau_from: float = 2.5) -> list[dict]:
     a = res.attrs
     l0, height, length = cfg.particle_spacing, cfg.reference_height, cfg.tank.length
     re = cfg.kernel.re_pnd * l0
-    n0 = lattice_constants(cfg.kernel.re_pnd, l0, 2).n0
+    n0 = lattice_constants(cfg.kernel.re_pnd, l0, int(a.get("dim", 2))).n0
     scale = a["rho"] * a["g"] * height
     rows = []
     for name, t in zip(res.snapshot_names, res.snapshot_times, strict=True):
@@ -56,7 +56,7 @@ def corner_pnd(path: str, corner: float, tau_from: float = 2.5) -> list[dict]:
         if not len(sel):
             continue
         r = np.linalg.norm(x[sel, None, :] - x[None, :, :], axis=-1)
-        w = np.where((r > 0) & (r < re), re / np.where(r > 0, r, re) - 1.0, 0.0)
+        w = np.asarray(weight(r, re))  # the particle itself (r = 0) and pairs beyond re give 0
         rows.append({"tau": tau, "particles": int(len(sel)), "pnd_over_n0": float(np.mean(w.sum(axis=1)) / n0),
                      "cp_mean": float(np.mean(p[sel]) / scale)})
     return rows
