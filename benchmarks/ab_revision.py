@@ -173,6 +173,11 @@ def main() -> None:
                          "--before-attr (a function replaced), --before-model (a model variant) or --after-option "
                          "(XLA options)")
     options = dict(_option(o) for o in args.after_option)
+    if options:  # an option XLA does not know fails here, before the warm-up run
+        try:
+            jax.jit(lambda x: x).lower(0.0).compile(compiler_options=options)
+        except Exception as e:  # jax raises its runtime error type, which differs between versions
+            raise SystemExit(f"--after-option: {e}") from None
     cfg = load_config(args.config, [f"particle_spacing={args.l0}", f"time.end={args.warm}", *args.set])
     warm = run(cfg)
     model, state = warm.model, warm.state
