@@ -28,7 +28,7 @@ import yaml  # noqa: E402
 
 from mpsjax.config import load_config  # noqa: E402
 from mpsjax.geometry import FLUID  # noqa: E402
-from mpsjax.io import read_result, read_snapshot  # noqa: E402
+from mpsjax.io import Result, read_result, read_snapshot  # noqa: E402
 from mpsjax.kernel import lattice_constants, weight  # noqa: E402
 from mpsjax.metrics import load_lobovsky_sensor1  # noqa: E402
 
@@ -36,9 +36,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from score_result import score  # noqa: E402
 
 
-def corner_pnd(path: str, corner: float, tau_from: float = 2.5) -> list[dict]:
-    """Per snapshot from `tau_from`: mean n/n0 and Cp of the pressurised fluid within `corner` of the far corner."""
-    res = read_result(path)
+def corner_pnd(res: Result, corner: float, tau_from: float = 2.5) -> list[dict]:
+    """Per snapshot from `tau_from`: mean n/n0 and Cp of the pressurised fluid within `corner` of the far corner
+    (`res` from `read_result`; the snapshots are read from its file one at a time)."""
     cfg = load_config(yaml.safe_load(res.config))
     a = res.attrs
     l0, height, length = cfg.particle_spacing, cfg.reference_height, cfg.tank.length
@@ -50,7 +50,7 @@ def corner_pnd(path: str, corner: float, tau_from: float = 2.5) -> list[dict]:
         tau = float(t * np.sqrt(a["g"] / height))
         if tau < tau_from:
             continue
-        s = read_snapshot(path, name)
+        s = read_snapshot(res.path, name)
         x, p, kind = s["position"], s["pressure"], s["kind"]
         sel = np.flatnonzero((kind == FLUID) & (x[:, 0] > length - corner) & (x[:, 1] < corner) & (p > 0))
         if not len(sel):
@@ -77,7 +77,7 @@ def main() -> None:
         s = score(args.result, name)
         out["probes"][name] = {"method": res.probe_attrs[name].get("method"), "size": res.probe_attrs[name].get("size"),
                                **{k: s[k] for k in ("nrmsd_range", "bias", "nrmsd_lowpass", "first_impact_tau")}}
-    out["corner"] = corner_pnd(args.result, args.corner)
+    out["corner"] = corner_pnd(res, args.corner)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "p1_probe_rules.json").write_text(json.dumps(out, indent=2))
 
